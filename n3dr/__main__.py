@@ -1,0 +1,3 @@
+from n3dr.cli import main
+
+raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""Thin CLI adapters, one module per subcommand (see n3dr/cli.py for the contract)."""

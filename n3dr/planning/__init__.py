@@ -1,0 +1,1 @@
+"""n3dr.planning"""

@@ -1,0 +1,48 @@
+"""Virtual-lab configuration (owned by ``n3dr.sim``)."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field
+
+from n3dr.configbase import Section
+
+
+class FaultsConfig(Section):
+    """Scripted faults injected by the virtual lab."""
+
+    radio_loss_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of CRTP datagrams dropped in each direction.")
+    link_drop_at_s: float | None = Field(None, ge=0.0, description="Simulation time at which the radio link drops (None: never).")
+    link_drop_duration_s: float | None = Field(None, gt=0.0, description="How long the link stays down; None means for good.")
+    camera_stall_at_s: float | None = Field(None, ge=0.0, description="Time at which the camera stops sending frames (None: never).")
+    camera_stall_duration_s: float | None = Field(None, gt=0.0, description="Length of the camera stall; None means for good.")
+    camera_disconnect_at_s: float | None = Field(None, ge=0.0, description="Time at which the AI-deck drops its TCP client.")
+    cpx_corrupt_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of image frames sent with corrupted bytes.")
+    cpx_truncate_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of image frames cut short.")
+    battery_sag_v: float = Field(0.0, ge=0.0, le=1.0, description="Extra battery voltage sag under load, volts.")
+    uwb_outlier_rate_hz: float = Field(0.0, ge=0.0, description="Extra UWB outliers per second (on top of the nominal rate).")
+    uwb_dropout_at_s: float | None = Field(None, ge=0.0, description="Time at which UWB positioning drops out.")
+    uwb_dropout_duration_s: float | None = Field(None, gt=0.0, description="Length of the UWB dropout; None means for good.")
+    mocap_dropout_at_s: float | None = Field(None, ge=0.0, description="Time at which mocap poses stop arriving.")
+    mocap_dropout_duration_s: float | None = Field(None, gt=0.0, description="Length of the mocap dropout; None means for good.")
+
+
+class SimConfig(Section):
+    """The built-in virtual lab: simulated Crazyflie firmware and AI-deck cameras on loopback."""
+
+    host: str = Field("127.0.0.1", description="Address the simulated radios and cameras bind to.")
+    crtp_base_port: int = Field(19850, ge=1024, le=65000, description="UDP port of UAV 0's simulated firmware; UAV i uses base+i.")
+    cpx_base_port: int = Field(5000, ge=1024, le=65000, description="TCP port of UAV 0's simulated AI-deck; UAV i uses base+i.")
+    scene: str = Field("printed", description="Scene name (printed, spot, tall) or path to a mesh file.")
+    seed: int = Field(0, description="Seed of every random process in the lab (noise, faults, textures).")
+    camera_rate_hz: float = Field(5.0, gt=0.0, le=60.0, description="Frames per second each simulated AI-deck streams.")
+    camera_format: Literal["raw", "jpeg"] = Field("raw", description="Image payload format of the simulated streamer.")
+    camera_pitch_down_rad: float = Field(0.0, ge=-1.6, le=1.6, description="Camera mount tilt below the body's forward axis.")
+    sensor_noise_std: float = Field(2.0, ge=0.0, description="Gaussian pixel noise, in 8-bit grey levels.")
+    motion_blur: bool = Field(True, description="Blur images along the image-plane motion from the current velocity.")
+    gust_std_mps: float = Field(0.0, ge=0.0, description="Standard deviation of random wind gusts.")
+    hover_drift_std_m: float = Field(0.005, ge=0.0, description="Standard deviation of hover position wobble.")
+    battery_full_v: float = Field(4.2, gt=3.0, le=4.4, description="Battery voltage at take-off from full.")
+    real_time_factor: float = Field(1.0, gt=0.0, le=20.0, description="Simulation speed relative to the wall clock.")
+    faults: FaultsConfig = Field(default_factory=FaultsConfig, description="Scripted faults.")
