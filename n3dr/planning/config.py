@@ -1,10 +1,16 @@
-"""Coverage manager / viewpoint selection configuration (owned by ``n3dr.planning``)."""
+"""Coverage manager / viewpoint selection configuration (owned by ``n3dr.planning``).
+
+R (``mission.regions``), τ_coverage (``mission.tau_coverage``), R_filter
+(``mission.r_filter_m``), Δz (``mission.delta_z_m``), the object centroid and the orbit
+(centre, radius, altitude) live in the ``mission`` section; this section holds only what
+the planner adds on top of them.
+"""
 
 from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from n3dr.configbase import Section
 
@@ -17,9 +23,33 @@ class PlanningConfig(Section):
     )
     dbscan_eps_m: float = Field(0.03, gt=0.0, description="DBSCAN neighbourhood radius for clustering the cloud.")
     dbscan_min_points: int = Field(10, ge=1, description="DBSCAN minimum points per core point.")
-    slices: int = Field(24, ge=2, description="Fixed angular slices of the orbit (grouped into regions).")
-    min_separation_m: float = Field(0.5, gt=0.0, description="Minimum distance between two UAVs along their paths.")
+    slices: int = Field(24, ge=2, le=360, description="Fixed angular slices of the orbit (grouped into regions); rounded up to a multiple of the region count.")
+    region_offset_rad: float = Field(0.0, ge=-6.2832, le=6.2832, description="Azimuth where region 0 starts (about the object centroid, counter-clockwise from +x).")
+    max_incidence_deg: float = Field(
+        80.0, gt=0.0, le=90.0, description="Visibility rule: a point faces a region when the angle between its outward normal and the ray to some sample of the region's orbit arc is below this."
+    )
+    normal_radius_m: float = Field(0.06, gt=0.0, description="Neighbourhood radius for open3d normal estimation when the cloud has no normals.")
+    normal_max_nn: int = Field(30, ge=3, description="Maximum neighbours for normal estimation.")
+    remove_below_z_m: float | None = Field(None, description="Drop points below this height before clustering (a floor cut); none by default.")
+    min_separation_m: float = Field(0.5, gt=0.0, description="Minimum 3D distance between two UAVs, checked along their sampled paths.")
     max_speed_mps: float = Field(0.3, gt=0.0, le=2.0, description="Speed limit used to time waypoints.")
-    max_yaw_rate_radps: float = Field(0.8, gt=0.0, description="Yaw-rate limit used to time waypoints.")
+    max_yaw_rate_radps: float = Field(0.8, gt=0.0, le=10.0, description="Yaw-rate limit used to time waypoints.")
     geofence_min_m: tuple[float, float, float] = Field((-2.0, -2.0, 0.2), description="Lower corner of the flight volume.")
     geofence_max_m: tuple[float, float, float] = Field((2.0, 2.0, 2.0), description="Upper corner of the flight volume.")
+    waypoint_spacing_rad: float = Field(0.26, gt=0.01, le=1.6, description="Largest azimuth step between consecutive go-to waypoints along the orbit arc.")
+    sample_dt_s: float = Field(0.05, gt=0.0, le=1.0, description="Time step of the sampled trajectories used for the separation check.")
+    slow_orbit_speed_mps: float = Field(0.08, gt=0.0, le=1.0, description="Speed of the slow orbit a UAV flies inside its region while it waits for the next decision.")
+    slow_orbit_fraction: float = Field(0.6, ge=0.0, le=1.0, description="Slow-orbit half-amplitude as a fraction of the region's half-sector (reduced further when a neighbour is close).")
+    static_laps: float = Field(1.0, gt=0.0, le=20.0, description="static policy: full orbits (shared between the UAVs) after which it terminates.")
+    gain_direction_bins: int = Field(96, ge=8, le=2000, description="gain policy: number of surface-normal direction bins (Fibonacci sphere) about the centroid.")
+    gain_min_points_per_bin: int = Field(8, ge=1, description="gain policy: well-triangulated points a direction bin needs to count as covered.")
+    gain_min_track: int = Field(3, ge=2, description="gain policy with cameras: cameras that must face a point for it to count (track-length proxy).")
+    gain_min_triangulation_deg: float = Field(5.0, ge=0.0, le=90.0, description="gain policy with cameras: smallest spread of the viewing rays of a point for it to count.")
+    gain_terminate_fraction: float = Field(0.9, gt=0.0, le=1.0, description="gain policy: terminate when every region has at least this fraction of its direction bins covered.")
+    gain_travel_offset_m: float = Field(0.3, gt=0.0, description="gain policy: gain per metre is gain / (travel + this), so near regions are not infinitely attractive.")
+
+    @model_validator(mode="after")
+    def _fence_ordered(self) -> PlanningConfig:
+        if any(lo >= hi for lo, hi in zip(self.geofence_min_m, self.geofence_max_m, strict=True)):
+            raise ValueError(f"geofence_min_m {self.geofence_min_m} must be below geofence_max_m {self.geofence_max_m} on every axis")
+        return self
