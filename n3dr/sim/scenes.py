@@ -296,8 +296,8 @@ def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
     parts = []
     h, r = ROOM_HEIGHT_M, ROOM_HALF_M
     fv, ft = box_mesh(np.array([-r, -r, -0.01]), np.array([r, r, 0.0]))
-    floor_tex = speckle_texture(tex_px, rng, base_rgb=(0.55, 0.45, 0.35), contrast=0.6, octaves_px=(3, 6, 12, 40, 120),
-                                dots=tex_px // 2, dot_radius_px=(1, 4))
+    floor_tex = speckle_texture(tex_px, rng, base_rgb=(0.55, 0.45, 0.35), contrast=0.6, octaves_px=(8, 16, 40, 120),
+                                dots=tex_px // 4, dot_radius_px=(4, 10))
     top = [t for t in ft if np.allclose(fv[t][:, 2], 0.0)]
     ft = np.array(top, np.int32)
     parts.append(TexturedMesh("floor", fv, ft, box_uvs(fv, ft, 2 * r), floor_tex))
@@ -310,8 +310,8 @@ def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
     ]
     for k, (lo, hi) in enumerate(walls):
         v, t = box_mesh(lo, hi)
-        tex = speckle_texture(tex_px, rng, base_rgb=bases[k], contrast=0.7, octaves_px=(3, 8, 20, 60, 150),
-                              dots=tex_px, dot_radius_px=(2, 8))
+        tex = speckle_texture(tex_px, rng, base_rgb=bases[k], contrast=0.7, octaves_px=(8, 20, 60, 150),
+                              dots=tex_px // 4, dot_radius_px=(5, 14))
         parts.append(TexturedMesh(f"wall{k}", v, t, box_uvs(v, t, 2 * r), tex))
     return parts
 
@@ -319,8 +319,8 @@ def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
 def _pedestal(top_z_m: float, half_xy_m: tuple[float, float], rng: np.random.Generator) -> TexturedMesh:
     hx, hy = half_xy_m
     v, t = box_mesh(np.array([-hx, -hy, 0.0]), np.array([hx, hy, top_z_m]))
-    tex = speckle_texture(512, rng, base_rgb=(0.35, 0.35, 0.4), contrast=0.5, octaves_px=(3, 6, 16, 48))
-    return TexturedMesh("pedestal", v, t, box_uvs(v, t, 0.5), tex)
+    tex = speckle_texture(512, rng, base_rgb=(0.35, 0.35, 0.4), contrast=0.5, octaves_px=(8, 16, 48))
+    return TexturedMesh("pedestal", v, t, box_uvs(v, t, 1.0), tex)
 
 
 def _place_object(verts: np.ndarray) -> tuple[np.ndarray, float]:
@@ -332,8 +332,11 @@ def _place_object(verts: np.ndarray) -> tuple[np.ndarray, float]:
 
 
 def _object_speckle(rng: np.random.Generator, size_px: int = 1024) -> np.ndarray:
-    return speckle_texture(size_px, rng, base_rgb=(0.55, 0.5, 0.45), contrast=0.9, octaves_px=(2, 4, 8, 24),
-                           dots=size_px * 2, dot_radius_px=(1, 4), saturation=0.6)
+    """Print speckle for a texture spanning ~0.5 m: features from ~5 mm (a pixel at 1 m) to ~5 cm."""
+    f = size_px / 1024
+    return speckle_texture(size_px, rng, base_rgb=(0.55, 0.5, 0.45), contrast=0.9,
+                           octaves_px=tuple(int(o * f) for o in (10, 20, 40, 100)),
+                           dots=size_px // 2, dot_radius_px=(int(6 * f), int(14 * f)), saturation=0.6)
 
 
 def _load_mesh_file(path: Path, rng: np.random.Generator) -> list[TexturedMesh]:
@@ -372,14 +375,14 @@ def _load_mesh_file(path: Path, rng: np.random.Generator) -> list[TexturedMesh]:
     else:
         tex = _object_speckle(rng)
         vc = np.asarray(m.vertex_colors, np.float32) if m.has_vertex_colors() else None
-        part = TexturedMesh("object", verts, tris, box_uvs(verts, tris, 0.3), tex, is_object=True, vertex_colors=vc)
+        part = TexturedMesh("object", verts, tris, box_uvs(verts, tris, 0.5), tex, is_object=True, vertex_colors=vc)
     return [part]
 
 
 def _overlay_speckle(tex: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     import cv2
 
-    sp = speckle_texture(tex.shape[0], rng, base_rgb=(1.0, 1.0, 1.0), contrast=0.6, octaves_px=(2, 4, 8), saturation=0.0)
+    sp = speckle_texture(tex.shape[0], rng, base_rgb=(1.0, 1.0, 1.0), contrast=0.6, octaves_px=(6, 12, 24), saturation=0.0)
     sp = cv2.resize(sp, (tex.shape[1], tex.shape[0]))
     return np.clip(tex.astype(np.float32) * (sp.astype(np.float32) / 255.0) * 1.1, 0, 255).astype(np.uint8)
 
@@ -398,7 +401,7 @@ def load_scene(name: str = "printed", seed: int = 0, texture_px: int = 2048) -> 
     if name == "printed":
         v, t = printed_block_mesh()
         v, base = _place_object(v)
-        obj = [TexturedMesh("object", v, t, box_uvs(v, t, 0.25), _object_speckle(rng, 2048), is_object=True)]
+        obj = [TexturedMesh("object", v, t, box_uvs(v, t, 0.5), _object_speckle(rng), is_object=True)]
         ped = (0.2, 0.07)
     elif name == "spot":
         path = SCENES_DIR / "spot" / "spot.obj"
@@ -420,7 +423,7 @@ def load_scene(name: str = "printed", seed: int = 0, texture_px: int = 2048) -> 
     elif name == "tall":
         v, t = tall_mesh(seed=seed)
         v, base = _place_object(v)
-        obj = [TexturedMesh("object", v, t, box_uvs(v, t, 0.3), _object_speckle(rng, 2048), is_object=True)]
+        obj = [TexturedMesh("object", v, t, box_uvs(v, t, 0.5), _object_speckle(rng), is_object=True)]
         ped = (0.09, 0.09)
     else:
         obj = _load_mesh_file(Path(name).expanduser(), rng)

@@ -1,0 +1,136 @@
+"""Fields: the nerfacto field, the proposal density fields and the background model.
+
+Positions arrive in the normalised scene frame (object near the origin, see
+:mod:`n3dr.nerf.data`), are L∞-contracted (:func:`contract_linf`) into the ball of radius 2,
+mapped to [0, 1]^3 by ``(x + 2) / 4`` and hash-encoded.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from n3dr.nerf.encodings import HashEncoding, spherical_harmonics_deg4
+
+
+def contract_linf(x: Tensor) -> Tensor:
+    """Mip-NeRF 360 scene contraction with the L∞ norm, (..., 3) → (..., 3) in [-2, 2].
+
+    ``x`` is kept when ``‖x‖∞ ≤ 1``, else mapped to ``(2 - 1/‖x‖∞) · x/‖x‖∞``.
+    """
+    n = x.abs().amax(dim=-1, keepdim=True)
+    safe = n.clamp_min(1e-9)
+    return torch.where(n <= 1.0, x, (2.0 - 1.0 / safe) * (x / safe))
+
+
+def to_unit_cube(x: Tensor) -> Tensor:
+    """Contract and map normalised scene points (..., 3) into [0, 1]^3."""
+    return (contract_linf(x) + 2.0) / 4.0
+
+
+class _TruncExp(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):  # type: ignore[override]
+        ctx.save_for_backward(x)
+        return torch.exp(x)
+
+    @staticmethod
+    def backward(ctx, g):  # type: ignore[override]
+        (x,) = ctx.saved_tensors
+        return g * torch.exp(x.clamp(max=15.0))
+
+
+def trunc_exp(x: Tensor) -> Tensor:
+    """exp(x) whose gradient uses exp(min(x, 15)) so that large densities do not blow up."""
+    return _TruncExp.apply(x)
+
+
+def mlp(n_in: int, width: int, n_hidden_layers: int, n_out: int) -> nn.Sequential:
+    """ReLU MLP with ``n_hidden_layers`` hidden layers of ``width`` and a linear output."""
+    layers: list[nn.Module] = []
+    d = n_in
+    for _ in range(n_hidden_layers):
+        layers += [nn.Linear(d, width), nn.ReLU(inplace=True)]
+        d = width
+    layers.append(nn.Linear(d, n_out))
+    return nn.Sequential(*layers)
+
+
+class DensityField(nn.Module):
+    """Proposal density field: a small hash grid and MLP giving density only."""
+
+    def __init__(self, n_levels: int = 5, log2_table_size: int = 17, base_res: int = 16,
+                 max_res: int = 128, width: int = 16, n_hidden_layers: int = 1,
+                 average_init_density: float = 1.0) -> None:
+        super().__init__()
+        self.encoding = HashEncoding(n_levels, 2, log2_table_size, base_res, max_res)
+        self.mlp = mlp(self.encoding.n_output_dims, width, n_hidden_layers, 1)
+        self.average_init_density = average_init_density
+
+    def density(self, x: Tensor) -> Tensor:
+        """Density (N,) of normalised scene points x (N, 3); zero outside the contracted cube."""
+        u = to_unit_cube(x)
+        raw = self.mlp(self.encoding(u)).squeeze(-1)
+        return self.average_init_density * trunc_exp(raw - 1.0)
+
+
+class NerfactoField(nn.Module):
+    """Nerfacto field: hash grid → density MLP (density + geometry feature) → colour MLP.
+
+    The colour MLP sees SH(direction, degree 4), the geometry feature and a per-image
+    appearance embedding (the mean embedding when no image index is given).
+    """
+
+    def __init__(self, n_images: int, n_levels: int = 16, log2_table_size: int = 19,
+                 base_res: int = 16, max_res: int = 2048, geo_feat_dim: int = 15,
+                 hidden_dim: int = 64, n_hidden_layers: int = 1, hidden_dim_color: int = 64,
+                 n_hidden_layers_color: int = 2, appearance_dim: int = 32,
+                 average_init_density: float = 0.01) -> None:
+        super().__init__()
+        self.encoding = HashEncoding(n_levels, 2, log2_table_size, base_res, max_res)
+        self.geo_feat_dim = geo_feat_dim
+        self.base_mlp = mlp(self.encoding.n_output_dims, hidden_dim, n_hidden_layers, 1 + geo_feat_dim)
+        self.appearance_dim = appearance_dim
+        self.appearance = nn.Embedding(max(n_images, 1), appearance_dim) if appearance_dim > 0 else None
+        if self.appearance is not None:
+            nn.init.normal_(self.appearance.weight, std=0.01)
+        self.color_mlp = mlp(16 + geo_feat_dim + appearance_dim, hidden_dim_color, n_hidden_layers_color, 3)
+        self.average_init_density = average_init_density
+
+    def density_and_feature(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Density (N,) and geometry feature (N, G) of normalised scene points x (N, 3)."""
+        h = self.base_mlp(self.encoding(to_unit_cube(x)))
+        return self.average_init_density * trunc_exp(h[:, 0] - 1.0), h[:, 1:]
+
+    def density(self, x: Tensor) -> Tensor:
+        """Density (N,) only."""
+        return self.density_and_feature(x)[0]
+
+    def appearance_of(self, image_idx: Tensor | None, n: int, device: torch.device) -> Tensor | None:
+        """Appearance embeddings (n, A) for image indices (n,), or the mean embedding."""
+        if self.appearance is None:
+            return None
+        if image_idx is None:
+            return self.appearance.weight.mean(dim=0, keepdim=True).expand(n, -1)
+        return self.appearance(image_idx)
+
+    def forward(self, x: Tensor, d: Tensor, image_idx: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Density (N,) and colour (N, 3) of points x (N, 3) seen along unit directions d (N, 3)."""
+        density, feat = self.density_and_feature(x)
+        parts = [spherical_harmonics_deg4(d), feat]
+        app = self.appearance_of(image_idx, x.shape[0], x.device)
+        if app is not None:
+            parts.append(app)
+        rgb = torch.sigmoid(self.color_mlp(torch.cat(parts, dim=-1)))
+        return density, rgb
+
+
+class BackgroundModel(nn.Module):
+    """Environment colour as a function of the ray direction: SH(d) → small MLP → RGB (N, 3)."""
+
+    def __init__(self, width: int = 32) -> None:
+        super().__init__()
+        self.mlp = mlp(16, width, 1, 3)
+
+    def forward(self, d: Tensor) -> Tensor:
+        return torch.sigmoid(self.mlp(spherical_harmonics_deg4(d)))

@@ -1,0 +1,404 @@
+"""Angular coverage of the object (the paper's Algorithm 1, Section III-A), pure functions.
+
+Pipeline on one sparse cloud (world frame, z up, metres):
+
+1. drop non-finite rows; optional floor cut (``planning.remove_below_z_m``);
+2. C_obj: configured, or estimated robustly (:func:`estimate_centroid`);
+3. keep the points within R_filter of C_obj (:func:`radius_mask`);
+4. open3d DBSCAN; keep the object's cluster — the largest one, ties broken by the
+   cluster mean nearest C_obj (:func:`object_cluster_mask`);
+5. normals: the cloud's own, else estimated with open3d; both are oriented away from C_obj;
+6. the orbit is divided into ``slices`` fixed angular segments (by the azimuth about the
+   object, equivalently by the yaw of a UAV that looks at it: ψ = azimuth + π), grouped into
+   R regions of consecutive slices;
+7. **visibility rule**: point p with outward normal n is visible from region k when
+   (a) its azimuth about C_obj lies in region k's sector and
+   (b) its surface faces the region's orbit arc: for at least one sample v of the arc
+   (one per slice edge/centre, at the flight altitude) the angle between n and v − p is below
+   ``planning.max_incidence_deg``;
+8. S_k = |C_k|, the number of visible points of region k (:func:`algorithm1_scores`).
+
+The gain policy's coverage (:func:`direction_coverage`) bins outward normals on a Fibonacci
+sphere and counts, per bin, the points that are well triangulated (when camera centres are
+given: ≥ ``gain_min_track`` facing cameras whose rays spread ≥ ``gain_min_triangulation_deg``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from n3dr.errors import InputError
+
+TWO_PI = 2.0 * np.pi
+
+
+@dataclass(frozen=True)
+class CoverageInput:
+    """One coverage update: a world-frame sparse cloud and, optionally, the registered cameras.
+
+    Attributes:
+        points_m: (N, 3) points.
+        normals: (N, 3) normals or None (then estimated).
+        camera_centers_m: (M, 3) registered camera centres or None (the gain policy then
+            counts every object point as well triangulated).
+        iteration: the SfM merge this cloud came from (journalled), or None.
+    """
+
+    points_m: np.ndarray
+    normals: np.ndarray | None = None
+    camera_centers_m: np.ndarray | None = None
+    iteration: int | None = None
+
+
+@dataclass(frozen=True)
+class OrbitGeometry:
+    """The orbit and its regions (from ``mission`` and ``planning`` config).
+
+    ``center_m`` is the orbit centre (x, y; z unused for the circle), ``centroid_m`` the
+    configured object centroid or None for "auto".
+    """
+
+    center_m: tuple[float, float, float]
+    radius_m: float
+    altitude_m: float
+    delta_z_m: float
+    regions: int
+    slices: int
+    offset_rad: float = 0.0
+    centroid_m: tuple[float, float, float] | None = None
+
+    @property
+    def effective_slices(self) -> int:
+        """Slices rounded up to a multiple of the region count (each region gets whole slices)."""
+        per = -(-self.slices // self.regions)
+        return per * self.regions
+
+    @property
+    def sector_rad(self) -> float:
+        return TWO_PI / self.regions
+
+    def region_center_azimuth(self, k: int | np.ndarray) -> np.ndarray | float:
+        """Azimuth (rad) of the centre of region ``k``."""
+        return self.offset_rad + (np.asarray(k) + 0.5) * self.sector_rad
+
+    def orbit_point(self, azimuth_rad: float, z_m: float) -> np.ndarray:
+        """(3,) point of the orbit circle at ``azimuth_rad`` and height ``z_m``."""
+        c = self.center_m
+        return np.array([c[0] + self.radius_m * np.cos(azimuth_rad), c[1] + self.radius_m * np.sin(azimuth_rad), z_m])
+
+    def uav_altitude_m(self, i: int) -> float:
+        """Altitude of UAV ``i``: the base altitude plus i·Δz."""
+        return self.altitude_m + i * self.delta_z_m
+
+
+@dataclass(frozen=True)
+class PreparedCloud:
+    """The object's points after filtering and clustering.
+
+    Attributes:
+        points_m: (K, 3) object-cluster points. normals: (K, 3) unit, outward.
+        centroid_m: (3,) C_obj used for filtering and azimuths.
+        counts: numbers of points at each stage (input, finite, in R_filter, object).
+    """
+
+    points_m: np.ndarray
+    normals: np.ndarray
+    centroid_m: np.ndarray
+    counts: dict[str, int] = field(default_factory=dict)
+
+
+# ----------------------------------------------------------------------------- validation
+
+
+def as_cloud(points_m: np.ndarray, normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Check shapes and drop non-finite rows. Returns ``(points (N', 3), normals (N', 3) | None)``.
+
+    Raises :class:`InputError` when the arrays are not (N, 3) or disagree in length.
+    """
+    p = np.asarray(points_m, dtype=float)
+    if p.size == 0:
+        p = p.reshape(0, 3)
+    if p.ndim != 2 or p.shape[1] != 3:
+        raise InputError(f"point cloud must be an (N, 3) array, got shape {p.shape}")
+    n = None
+    if normals is not None:
+        n = np.asarray(normals, dtype=float)
+        if n.size == 0:
+            n = n.reshape(0, 3)
+        if n.shape != p.shape:
+            raise InputError(f"normals shape {n.shape} does not match points shape {p.shape}")
+    ok = np.isfinite(p).all(axis=1)
+    if n is not None:
+        ok &= np.isfinite(n).all(axis=1)
+        ok &= np.linalg.norm(n, axis=1) > 1e-9 if len(n) else ok
+    p = p[ok]
+    if n is not None:
+        n = n[ok]
+        n = n / np.linalg.norm(n, axis=1, keepdims=True) if len(n) else n
+    return p, n
+
+
+# ----------------------------------------------------------------------------- filtering
+
+
+def estimate_centroid(points_m: np.ndarray, orbit_center_m: np.ndarray, orbit_radius_m: float, r_filter_m: float, iterations: int = 5) -> np.ndarray:
+    """Robust object centroid (3,) from a cloud (N, 3).
+
+    Starts from the coordinate-wise median of the points inside the orbit cylinder (horizontal
+    distance to the orbit centre below the orbit radius), then repeats ``iterations`` times:
+    median of the points within R_filter of the current estimate. Medians ignore far clutter
+    and floaters. Falls back to the orbit centre when no point is inside the orbit.
+    """
+    p = np.asarray(points_m, dtype=float)
+    c0 = np.asarray(orbit_center_m, dtype=float)
+    inside = np.linalg.norm(p[:, :2] - c0[:2], axis=1) < orbit_radius_m
+    if not inside.any():
+        return c0.copy()
+    c = np.median(p[inside], axis=0)
+    for _ in range(iterations):
+        near = np.linalg.norm(p - c, axis=1) <= r_filter_m
+        if not near.any():
+            break
+        c_new = np.median(p[near], axis=0)
+        if np.allclose(c_new, c, atol=1e-9):
+            break
+        c = c_new
+    return c
+
+
+def radius_mask(points_m: np.ndarray, centroid_m: np.ndarray, r_filter_m: float) -> np.ndarray:
+    """(N,) bool: points within ``r_filter_m`` of ``centroid_m`` (3,)."""
+    return np.linalg.norm(np.asarray(points_m, dtype=float) - np.asarray(centroid_m, dtype=float), axis=1) <= r_filter_m
+
+
+def object_cluster_mask(points_m: np.ndarray, centroid_m: np.ndarray, eps_m: float, min_points: int) -> np.ndarray:
+    """(N,) bool: the object's DBSCAN cluster (open3d) of ``points_m`` (N, 3).
+
+    The object's cluster is the largest; ties go to the cluster whose mean is nearest
+    ``centroid_m``. DBSCAN noise (label −1) and smaller clusters (floaters) are dropped.
+    """
+    import open3d as o3d
+
+    p = np.asarray(points_m, dtype=float)
+    if len(p) == 0:
+        return np.zeros(0, dtype=bool)
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    labels = np.asarray(pc.cluster_dbscan(eps=eps_m, min_points=min_points, print_progress=False))
+    valid = labels >= 0
+    if not valid.any():
+        return np.zeros(len(p), dtype=bool)
+    ids, sizes = np.unique(labels[valid], return_counts=True)
+    best = ids[sizes == sizes.max()]
+    if len(best) > 1:
+        dist = [np.linalg.norm(p[labels == i].mean(axis=0) - centroid_m) for i in best]
+        best = best[int(np.argmin(dist))]
+    else:
+        best = best[0]
+    return labels == best
+
+
+def estimate_normals(points_m: np.ndarray, centroid_m: np.ndarray, radius_m: float, max_nn: int) -> np.ndarray:
+    """Unit normals (N, 3) for ``points_m`` (N, 3) from open3d (PCA of a hybrid neighbourhood), oriented outward."""
+    import open3d as o3d
+
+    p = np.asarray(points_m, dtype=float)
+    if len(p) == 0:
+        return np.zeros((0, 3))
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=radius_m, max_nn=max_nn))
+    n = np.asarray(pc.normals, dtype=float).copy()
+    bad = ~np.isfinite(n).all(axis=1) | (np.linalg.norm(n, axis=1) < 1e-9)
+    n[bad] = p[bad] - centroid_m
+    return orient_outward(p, n, centroid_m)
+
+
+def orient_outward(points_m: np.ndarray, normals: np.ndarray, centroid_m: np.ndarray) -> np.ndarray:
+    """Flip normals (N, 3) so that ``n · (p − C_obj) ≥ 0``; returns unit normals (N, 3)."""
+    n = np.asarray(normals, dtype=float).copy()
+    out = np.asarray(points_m, dtype=float) - np.asarray(centroid_m, dtype=float)
+    flip = np.einsum("ij,ij->i", n, out) < 0
+    n[flip] *= -1.0
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    norm[norm < 1e-12] = 1.0
+    return n / norm
+
+
+def prepare_cloud(
+    inp: CoverageInput,
+    geom: OrbitGeometry,
+    *,
+    r_filter_m: float,
+    dbscan_eps_m: float,
+    dbscan_min_points: int,
+    normal_radius_m: float,
+    normal_max_nn: int,
+    remove_below_z_m: float | None = None,
+) -> PreparedCloud:
+    """Steps 1–5 of the module docstring: filter, cluster, normals."""
+    n_in = int(np.asarray(inp.points_m).reshape(-1, 3).shape[0]) if np.asarray(inp.points_m).size else 0
+    p, n = as_cloud(inp.points_m, inp.normals)
+    counts = {"input": n_in, "finite": len(p)}
+    if remove_below_z_m is not None and len(p):
+        keep = p[:, 2] >= remove_below_z_m
+        p, n = p[keep], (n[keep] if n is not None else None)
+    if geom.centroid_m is not None:
+        c = np.asarray(geom.centroid_m, dtype=float)
+    elif len(p):
+        c = estimate_centroid(p, np.asarray(geom.center_m, dtype=float), geom.radius_m, r_filter_m)
+    else:
+        c = np.asarray(geom.center_m, dtype=float)
+    keep = radius_mask(p, c, r_filter_m) if len(p) else np.zeros(0, dtype=bool)
+    p, n = p[keep], (n[keep] if n is not None else None)
+    counts["in_r_filter"] = len(p)
+    obj = object_cluster_mask(p, c, dbscan_eps_m, dbscan_min_points)
+    p, n = p[obj], (n[obj] if n is not None else None)
+    counts["object"] = len(p)
+    n = estimate_normals(p, c, normal_radius_m, normal_max_nn) if n is None else orient_outward(p, n, c)
+    return PreparedCloud(points_m=p, normals=n, centroid_m=c, counts=counts)
+
+
+# ----------------------------------------------------------------------------- regions
+
+
+def azimuths(points_m: np.ndarray, centroid_m: np.ndarray) -> np.ndarray:
+    """(N,) azimuth in [0, 2π) of ``points_m`` (N, 3) about ``centroid_m`` (3,)."""
+    d = np.asarray(points_m, dtype=float)[:, :2] - np.asarray(centroid_m, dtype=float)[:2]
+    return np.mod(np.arctan2(d[:, 1], d[:, 0]), TWO_PI)
+
+
+def region_of_azimuth(azimuth_rad: np.ndarray | float, regions: int, offset_rad: float = 0.0) -> np.ndarray:
+    """Region index (int array, same shape) of azimuths (rad)."""
+    a = np.mod(np.asarray(azimuth_rad, dtype=float) - offset_rad, TWO_PI)
+    return np.minimum((a / (TWO_PI / regions)).astype(int), regions - 1)
+
+
+def slice_of_yaw(yaw_rad: np.ndarray | float, geom: OrbitGeometry) -> np.ndarray:
+    """Slice index of a UAV that looks at the object with ``yaw_rad``: azimuth = yaw + π."""
+    a = np.mod(np.asarray(yaw_rad, dtype=float) + np.pi - geom.offset_rad, TWO_PI)
+    s = geom.effective_slices
+    return np.minimum((a / (TWO_PI / s)).astype(int), s - 1)
+
+
+def region_of_slice(slice_index: np.ndarray | int, geom: OrbitGeometry) -> np.ndarray:
+    """Region index of slice indices (regions are runs of consecutive slices)."""
+    return np.asarray(slice_index) // (geom.effective_slices // geom.regions)
+
+
+def arc_samples(geom: OrbitGeometry, k: int, z_m: float) -> np.ndarray:
+    """(S+1, 3) samples of region ``k``'s orbit arc: every slice edge and centre, at height ``z_m``."""
+    per = geom.effective_slices // geom.regions
+    a0 = geom.offset_rad + k * geom.sector_rad
+    az = a0 + np.linspace(0.0, geom.sector_rad, 2 * per + 1)
+    return np.stack([geom.orbit_point(a, z_m) for a in az])
+
+
+def visibility(points_m: np.ndarray, normals: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry, max_incidence_deg: float) -> np.ndarray:
+    """(R, N) bool: point j is visible from region k (the visibility rule of the module docstring)."""
+    p = np.asarray(points_m, dtype=float)
+    n = np.asarray(normals, dtype=float)
+    vis = np.zeros((geom.regions, len(p)), dtype=bool)
+    if len(p) == 0:
+        return vis
+    reg = region_of_azimuth(azimuths(p, centroid_m), geom.regions, geom.offset_rad)
+    cos_max = np.cos(np.deg2rad(max_incidence_deg))
+    for k in range(geom.regions):
+        idx = np.flatnonzero(reg == k)
+        if len(idx) == 0:
+            continue
+        v = arc_samples(geom, k, geom.altitude_m)  # (S, 3)
+        rays = v[None, :, :] - p[idx, None, :]  # (n, S, 3)
+        rays /= np.linalg.norm(rays, axis=2, keepdims=True) + 1e-12
+        cos = np.einsum("nsk,nk->ns", rays, n[idx])
+        vis[k, idx] = cos.max(axis=1) > cos_max
+    return vis
+
+
+def algorithm1_scores(prepared: PreparedCloud, geom: OrbitGeometry, max_incidence_deg: float) -> np.ndarray:
+    """S_k = |C_k| for every region: (R,) int."""
+    return visibility(prepared.points_m, prepared.normals, prepared.centroid_m, geom, max_incidence_deg).sum(axis=1)
+
+
+# ----------------------------------------------------------------------------- direction coverage (gain policy)
+
+
+def fibonacci_directions(n: int) -> np.ndarray:
+    """(n, 3) near-uniform unit directions on the sphere (Fibonacci lattice), deterministic."""
+    i = np.arange(n) + 0.5
+    z = 1.0 - 2.0 * i / n
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = np.pi * (3.0 - np.sqrt(5.0)) * i
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+
+
+def well_triangulated(points_m: np.ndarray, normals: np.ndarray, camera_centers_m: np.ndarray | None, *, max_incidence_deg: float, min_track: int, min_triangulation_deg: float, chunk: int = 4096) -> np.ndarray:
+    """(N,) bool: the point is seen well enough to count for the gain policy.
+
+    Without cameras every point counts. With camera centres (M, 3): the cameras that face the
+    point (angle between its normal and the ray below ``max_incidence_deg``) must number at
+    least ``min_track`` (track-length proxy), and the spread of their viewing rays — the largest
+    angle between the ray farthest from the mean ray and any other — must reach
+    ``min_triangulation_deg`` (triangulation-angle proxy).
+    """
+    p = np.asarray(points_m, dtype=float)
+    if camera_centers_m is None:
+        return np.ones(len(p), dtype=bool)
+    cams = np.asarray(camera_centers_m, dtype=float).reshape(-1, 3)
+    cams = cams[np.isfinite(cams).all(axis=1)]
+    out = np.zeros(len(p), dtype=bool)
+    if len(cams) < min_track or len(p) == 0:
+        return out
+    cos_max = np.cos(np.deg2rad(max_incidence_deg))
+    cos_tri = np.cos(np.deg2rad(min_triangulation_deg))
+    for s in range(0, len(p), chunk):
+        pp, nn = p[s : s + chunk], np.asarray(normals, dtype=float)[s : s + chunk]
+        rays = cams[None, :, :] - pp[:, None, :]  # (n, M, 3)
+        rays /= np.linalg.norm(rays, axis=2, keepdims=True) + 1e-12
+        facing = np.einsum("nmk,nk->nm", rays, nn) > cos_max  # (n, M)
+        track = facing.sum(axis=1)
+        w = facing[..., None] * rays
+        mean = w.sum(axis=1)
+        mean /= np.linalg.norm(mean, axis=1, keepdims=True) + 1e-12
+        dev = np.where(facing, np.einsum("nmk,nk->nm", rays, mean), 2.0)
+        far = np.argmin(dev, axis=1)  # the facing ray farthest from the mean
+        r_far = rays[np.arange(len(pp)), far]  # (n, 3)
+        c = np.where(facing, np.einsum("nmk,nk->nm", rays, r_far), 2.0)
+        spread_ok = c.min(axis=1) <= cos_tri
+        out[s : s + chunk] = (track >= min_track) & spread_ok
+    return out
+
+
+@dataclass(frozen=True)
+class DirectionCoverage:
+    """Per direction bin: how many good points it has and which regions observe it.
+
+    Attributes:
+        directions: (D, 3) bin directions. counts: (D,) good points per bin.
+        observable: (R, D) bool, bin d is seen from region k (the visibility rule on the bin
+            direction at C_obj). deficit: (D,) in [0, 1], 1 − min(count / need, 1).
+        fraction: (R,) covered fraction of each region's observable bins (1 where none).
+    """
+
+    directions: np.ndarray
+    counts: np.ndarray
+    observable: np.ndarray
+    deficit: np.ndarray
+    fraction: np.ndarray
+
+
+def direction_coverage(prepared: PreparedCloud, geom: OrbitGeometry, good: np.ndarray, *, n_bins: int, min_points_per_bin: int, max_incidence_deg: float) -> DirectionCoverage:
+    """Coverage as the fraction of object-surface directions seen by enough good points."""
+    dirs = fibonacci_directions(n_bins)
+    counts = np.zeros(n_bins, dtype=int)
+    if len(prepared.points_m):
+        b = np.argmax(prepared.normals @ dirs.T, axis=1)
+        counts = np.bincount(b[np.asarray(good, dtype=bool)], minlength=n_bins)
+    # a bin behaves like a surface point at C_obj + ε·d with normal d
+    c = prepared.centroid_m
+    observable = visibility(c + 1e-3 * dirs, dirs, c, geom, max_incidence_deg)
+    deficit = 1.0 - np.minimum(counts / float(min_points_per_bin), 1.0)
+    covered = counts >= min_points_per_bin
+    n_obs = observable.sum(axis=1)
+    frac = np.where(n_obs > 0, (observable & covered[None, :]).sum(axis=1) / np.maximum(n_obs, 1), 1.0)
+    return DirectionCoverage(directions=dirs, counts=counts, observable=observable, deficit=deficit, fraction=frac)
