@@ -116,6 +116,14 @@ class FrameAssembler:
         self._t_header = 0.0
         self._t_wall = 0.0
 
+    def reset(self, reason: str = "connection lost mid-frame") -> None:
+        """Forget a partial frame (counted as truncated), e.g. when the connection drops."""
+        if self._hdr is not None:
+            self.stats.dropped_truncated += 1
+            self.stats.note(f"frame truncated: {reason}")
+        self._hdr = None
+        self._buf.clear()
+
     @staticmethod
     def _is_header(payload: bytes) -> bool:
         return len(payload) == IMG_HEADER.size and payload[0] == IMG_MAGIC
@@ -235,6 +243,7 @@ class ImageStream:
             except (asyncio.TimeoutError, asyncio.IncompleteReadError, OSError, AiDeckError) as e:
                 self.stats.note(f"stream interrupted: {type(e).__name__}: {e}"[:120])
             finally:
+                self._asm.reset()
                 self.connected.clear()
                 writer.close()
                 with contextlib.suppress(Exception):

@@ -1,0 +1,308 @@
+"""Viewpoint policies: ``static`` (the paper's baseline orbit), ``algorithm1`` (the paper), ``gain`` (ours).
+
+All three score the regions, decide whether the object is covered and, if not, send every UAV
+to a distinct region through :mod:`n3dr.planning.assignment` (safe, feasible paths):
+
+* ``static`` — the fixed orbit: each UAV advances one region counter-clockwise per decision
+  and the mission ends after ``planning.static_laps`` orbits (shared between the UAVs). Scores
+  are Algorithm 1's, for display only.
+* ``algorithm1`` — S_k = |C_k|; terminate when min S_k ≥ τ_coverage; otherwise the UAV(s) go to
+  the region(s) with the smallest S_k (ties: the shorter flight), waypoint at the region's
+  centre on the orbit at the UAV's altitude, yaw ψ = atan2(y_obj − y_uav, x_obj − x_uav).
+* ``gain`` — coverage is the fraction of each region's surface-direction bins with enough
+  well-triangulated points (:func:`n3dr.planning.coverage.direction_coverage`); terminate when
+  every region reaches ``gain_terminate_fraction``; otherwise pick the assignment with the
+  largest expected gain (the unmet need of the bins a region observes, bins shared between two
+  UAVs' regions counted once) per metre flown.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from n3dr.planning.assignment import SafePlan, UavState, assign, current_region, plan_paths, ranked_tuples, travel_m
+from n3dr.planning.coverage import (
+    CoverageInput,
+    OrbitGeometry,
+    PreparedCloud,
+    algorithm1_scores,
+    direction_coverage,
+    prepare_cloud,
+    well_triangulated,
+)
+from n3dr.planning.errors import PlanningError
+from n3dr.planning.waypoints import Limits, Waypoint
+
+POLICIES = ("static", "algorithm1", "gain")
+
+
+@dataclass(frozen=True)
+class PlannerSettings:
+    """Everything the policies read, resolved from ``mission`` and ``planning`` config."""
+
+    geom: OrbitGeometry
+    limits: Limits
+    tau_coverage: int
+    r_filter_m: float
+    policy: str = "algorithm1"
+    dbscan_eps_m: float = 0.03
+    dbscan_min_points: int = 10
+    max_incidence_deg: float = 80.0
+    normal_radius_m: float = 0.06
+    normal_max_nn: int = 30
+    remove_below_z_m: float | None = None
+    static_laps: float = 1.0
+    gain_direction_bins: int = 96
+    gain_min_points_per_bin: int = 8
+    gain_min_track: int = 3
+    gain_min_triangulation_deg: float = 5.0
+    gain_terminate_fraction: float = 0.9
+    gain_travel_offset_m: float = 0.3
+
+
+def settings_from_config(config) -> PlannerSettings:
+    """:class:`PlannerSettings` from an :class:`~n3dr.config.N3drConfig`."""
+    m, p = config.mission, config.planning
+    centroid = None if m.object_centroid_m == "auto" else tuple(float(v) for v in m.object_centroid_m)
+    geom = OrbitGeometry(
+        center_m=tuple(float(v) for v in m.orbit_center_m),
+        radius_m=m.orbit_radius_m,
+        altitude_m=m.altitude_m,
+        delta_z_m=m.delta_z_m,
+        regions=m.regions,
+        slices=p.slices,
+        offset_rad=p.region_offset_rad,
+        centroid_m=centroid,
+    )
+    limits = Limits(
+        max_speed_mps=p.max_speed_mps,
+        max_yaw_rate_radps=p.max_yaw_rate_radps,
+        geofence_min_m=p.geofence_min_m,
+        geofence_max_m=p.geofence_max_m,
+        min_separation_m=p.min_separation_m,
+        waypoint_spacing_rad=p.waypoint_spacing_rad,
+        sample_dt_s=p.sample_dt_s,
+        slow_orbit_speed_mps=p.slow_orbit_speed_mps,
+        slow_orbit_fraction=p.slow_orbit_fraction,
+    )
+    return PlannerSettings(
+        geom=geom,
+        limits=limits,
+        tau_coverage=m.tau_coverage,
+        r_filter_m=m.r_filter_m,
+        policy=p.policy,
+        dbscan_eps_m=p.dbscan_eps_m,
+        dbscan_min_points=p.dbscan_min_points,
+        max_incidence_deg=p.max_incidence_deg,
+        normal_radius_m=p.normal_radius_m,
+        normal_max_nn=p.normal_max_nn,
+        remove_below_z_m=p.remove_below_z_m,
+        static_laps=p.static_laps,
+        gain_direction_bins=p.gain_direction_bins,
+        gain_min_points_per_bin=p.gain_min_points_per_bin,
+        gain_min_track=p.gain_min_track,
+        gain_min_triangulation_deg=p.gain_min_triangulation_deg,
+        gain_terminate_fraction=p.gain_terminate_fraction,
+        gain_travel_offset_m=p.gain_travel_offset_m,
+    )
+
+
+@dataclass(frozen=True)
+class RegionScore:
+    """One region: its score (S_k for static/algorithm1, covered fraction for gain), |C_k| and centre."""
+
+    index: int
+    score: float
+    points: int
+    center_m: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class UavPlan:
+    """Where one UAV goes: the region, its goal pose, the go-to path and the slow orbit that follows."""
+
+    uav: int
+    region: int
+    position_m: tuple[float, float, float]
+    yaw_rad: float
+    path: tuple[Waypoint, ...]
+    slow_orbit: tuple[Waypoint, ...]
+    length_m: float
+    duration_s: float
+
+
+@dataclass(frozen=True)
+class CoverageDecision:
+    """The outcome of one coverage update."""
+
+    policy: str
+    regions: tuple[RegionScore, ...]
+    terminate: bool
+    plans: tuple[UavPlan, ...]
+    centroid_m: tuple[float, float, float]
+    counts: dict[str, int] = field(default_factory=dict)
+    min_separation_m: float | None = None
+    iteration: int | None = None
+
+    def to_json(self) -> dict:
+        """The ``n3dr plan --json`` object (rounded so that output is stable)."""
+        return {
+            "regions": [{"index": r.index, "score": _num(r.score), "center": [round(v, 6) for v in r.center_m]} for r in self.regions],
+            "terminate": bool(self.terminate),
+            "waypoints": [
+                {"uav": p.uav, "region": p.region, "position": [round(v, 6) for v in p.position_m], "yaw_rad": round(p.yaw_rad, 6)}
+                for p in self.plans
+            ],
+        }
+
+    def to_record(self) -> dict:
+        """A ``coverage.jsonl`` line: the JSON object plus policy, τ, centroid, counts, separation."""
+        rec = self.to_json()
+        rec.update(
+            policy=self.policy,
+            iteration=self.iteration,
+            centroid_m=[round(v, 6) for v in self.centroid_m],
+            points=[r.points for r in self.regions],
+            counts=dict(self.counts),
+            min_separation_m=None if self.min_separation_m is None or not np.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
+        )
+        return rec
+
+
+def _num(v: float) -> float | int:
+    return int(v) if float(v).is_integer() else round(float(v), 6)
+
+
+def _prepare(inp: CoverageInput, s: PlannerSettings) -> PreparedCloud:
+    return prepare_cloud(
+        inp,
+        s.geom,
+        r_filter_m=s.r_filter_m,
+        dbscan_eps_m=s.dbscan_eps_m,
+        dbscan_min_points=s.dbscan_min_points,
+        normal_radius_m=s.normal_radius_m,
+        normal_max_nn=s.normal_max_nn,
+        remove_below_z_m=s.remove_below_z_m,
+    )
+
+
+def _plans(safe: SafePlan, states: list[UavState]) -> tuple[UavPlan, ...]:
+    out = []
+    for st, k, tr, slow in zip(states, safe.regions, safe.trajectories, safe.slow_orbits, strict=True):
+        g = tr.goal
+        out.append(UavPlan(st.uav, int(k), g.position_m, g.yaw_rad, tr.waypoints, slow, tr.length_m, tr.duration_s))
+    return tuple(out)
+
+
+def decide(
+    inp: CoverageInput,
+    states: list[UavState],
+    settings: PlannerSettings,
+    *,
+    policy: str | None = None,
+    static_steps_done: int = 0,
+) -> CoverageDecision:
+    """One coverage update → :class:`CoverageDecision`. Pure and deterministic.
+
+    Args:
+        inp: the cloud (and optionally camera centres).
+        states: the UAVs now (1 or more, distinct ``uav`` indices).
+        settings: resolved config.
+        policy: overrides ``settings.policy``.
+        static_steps_done: decisions already taken by the static policy (its lap counter).
+    """
+    policy = policy or settings.policy
+    if policy not in POLICIES:
+        raise PlanningError(f"unknown policy {policy!r}", hint=f"one of {', '.join(POLICIES)}")
+    g = settings.geom
+    if not states:
+        raise PlanningError("no UAV states given")
+    if len({s.uav for s in states}) != len(states):
+        raise PlanningError("two UAV states share one index")
+    if len(states) > g.regions:
+        raise PlanningError(f"{len(states)} UAVs need at least {len(states)} regions, got {g.regions}")
+    states = sorted(states, key=lambda s: s.uav)
+    prep = _prepare(inp, settings)
+    c = prep.centroid_m
+    points = algorithm1_scores(prep, g, settings.max_incidence_deg)
+    centers = [tuple(float(v) for v in g.orbit_point(float(g.region_center_azimuth(k)), g.altitude_m)) for k in range(g.regions)]
+
+    if policy == "gain":
+        good = well_triangulated(
+            prep.points_m,
+            prep.normals,
+            inp.camera_centers_m,
+            max_incidence_deg=settings.max_incidence_deg,
+            min_track=settings.gain_min_track,
+            min_triangulation_deg=settings.gain_min_triangulation_deg,
+        )
+        cov = direction_coverage(
+            prep, g, good, n_bins=settings.gain_direction_bins, min_points_per_bin=settings.gain_min_points_per_bin, max_incidence_deg=settings.max_incidence_deg
+        )
+        scores = cov.fraction
+        terminate = bool(scores.min() >= settings.gain_terminate_fraction)
+    else:
+        scores = points.astype(float)
+        terminate = bool(points.min() >= settings.tau_coverage)
+
+    safe: SafePlan | None = None
+    if policy == "static":
+        terminate = static_steps_done >= int(np.ceil(settings.static_laps * g.regions / len(states)))
+        if not terminate:
+            target = tuple((current_region(s, g) + 1) % g.regions for s in states)
+            safe = plan_paths(states, target, g, c, settings.limits)
+            if safe is None:  # fall back to any safe assignment, nearest first
+                safe = assign(states, ranked_tuples(np.zeros(g.regions), states, g), g, c, settings.limits)
+    elif not terminate:
+        if policy == "algorithm1":
+            candidates = ranked_tuples(points, states, g)
+        else:
+            candidates = _gain_candidates(cov.observable, cov.deficit, states, g, settings.gain_travel_offset_m)
+        safe = assign(states, candidates, g, c, settings.limits)
+
+    regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k]) for k in range(g.regions))
+    return CoverageDecision(
+        policy=policy,
+        regions=regions,
+        terminate=terminate,
+        plans=_plans(safe, states) if safe is not None else (),
+        centroid_m=tuple(float(v) for v in c),
+        counts=dict(prep.counts),
+        min_separation_m=safe.min_separation_m if safe is not None else None,
+        iteration=inp.iteration,
+    )
+
+
+def _gain_candidates(observable: np.ndarray, deficit: np.ndarray, states: list[UavState], g: OrbitGeometry, offset_m: float) -> list[tuple[int, ...]]:
+    """Region tuples sorted by expected gain per metre (bins seen by two chosen regions count once)."""
+    import itertools
+
+    trav = np.array([[travel_m(s, k, g) for k in range(g.regions)] for s in states])
+    scored = []
+    for t in itertools.permutations(range(g.regions), len(states)):
+        seen = np.zeros(observable.shape[1], dtype=bool)
+        util = 0.0
+        for i, k in enumerate(t):
+            new = observable[k] & ~seen
+            util += float(deficit[new].sum()) / (trav[i, k] + offset_m)
+            seen |= observable[k]
+        scored.append((-round(util, 9), round(float(trav[np.arange(len(t)), list(t)].sum()), 9), t))
+    scored.sort()
+    return [t for _, _, t in scored]
+
+
+def opposing_starts(geom: OrbitGeometry, n_uavs: int, first_azimuth_rad: float | None = None) -> list[UavState]:
+    """Opposing start poses on the orbit: UAV i at azimuth a0 + 2π·i/n, at its altitude, facing the centre.
+
+    ``a0`` defaults to the centre of region 0's opposite side (π + half a sector) for UAV 0.
+    """
+    a0 = float(geom.region_center_azimuth(0)) + np.pi if first_azimuth_rad is None else first_azimuth_rad
+    out = []
+    for i in range(n_uavs):
+        a = a0 + 2.0 * np.pi * i / n_uavs
+        p = geom.orbit_point(a, geom.uav_altitude_m(i))
+        yaw = float(np.arctan2(geom.center_m[1] - p[1], geom.center_m[0] - p[0]))
+        out.append(UavState(i, (float(p[0]), float(p[1]), float(p[2])), yaw))
+    return out

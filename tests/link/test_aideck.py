@@ -1,0 +1,127 @@
+"""CPX image stream: reassembly, corrupt/truncated frames, reconnect, bounded memory."""
+
+from __future__ import annotations
+
+import asyncio
+import struct
+
+import numpy as np
+import pytest
+
+from n3dr.link.aideck import IMG_HEADER, FrameAssembler, ImageStream
+
+W, H = 40, 30
+
+
+def header(w: int = W, h: int = H, depth: int = 1, fmt: int = 0, size: int | None = None) -> bytes:
+    return IMG_HEADER.pack(0xBC, w, h, depth, fmt, w * h * depth if size is None else size)
+
+
+def chunks(data: bytes, n: int = 1020) -> list[bytes]:
+    return [data[i : i + n] for i in range(0, len(data), n)]
+
+
+def cpx_packet(payload: bytes, *, function: int = 5, last: bool = False) -> bytes:
+    routing = (4 << 3) | 3 | (0x40 if last else 0)  # GAP8 → HOST
+    return struct.pack("<HBB", len(payload) + 2, routing, function) + payload
+
+
+def test_raw_frame_reassembles_exactly() -> None:
+    img = np.random.default_rng(0).integers(0, 256, (H, W), dtype=np.uint8)
+    asm = FrameAssembler()
+    assert asm.feed(header()) is None
+    out = [asm.feed(c) for c in chunks(img.tobytes(), 500)]
+    assert all(o is None for o in out[:-1])
+    frame = out[-1]
+    assert frame is not None and np.array_equal(frame.image, img)
+    assert (frame.width, frame.height, asm.stats.frames) == (W, H, 1)
+
+
+def test_bayer_colour_gives_bgr() -> None:
+    asm = FrameAssembler(bayer=True)
+    asm.feed(header())
+    frame = asm.feed(bytes(W * H))
+    assert frame is not None and frame.image.shape == (H, W, 3)
+
+
+def test_jpeg_frame() -> None:
+    import cv2
+
+    img = np.full((H, W), 128, np.uint8)
+    jpg = cv2.imencode(".jpg", img)[1].tobytes()
+    asm = FrameAssembler()
+    asm.feed(header(fmt=1, size=len(jpg)))
+    frame = [asm.feed(c) for c in chunks(jpg, 100)][-1]
+    assert frame is not None and abs(int(frame.image.mean()) - 128) <= 2
+
+
+def test_truncated_frame_is_dropped_and_next_one_survives() -> None:
+    asm = FrameAssembler()
+    asm.feed(header())
+    asm.feed(bytes(100))  # cut short: the next header arrives
+    asm.feed(header())
+    frame = asm.feed(bytes(W * H))
+    assert frame is not None
+    assert asm.stats.dropped_truncated == 1 and asm.stats.frames == 1
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [header(size=12345), header(w=0), header(depth=9), header(fmt=7), header(size=2**31)],
+)
+def test_corrupt_headers_are_rejected_without_allocating(bad: bytes) -> None:
+    asm = FrameAssembler()
+    assert asm.feed(bad) is None
+    assert asm.feed(bytes(W * H)) is None  # data after a rejected header is ignored
+    assert asm.stats.dropped_corrupt == 1 and asm.stats.frames == 0
+    assert len(asm._buf) == 0
+
+
+def test_corrupt_jpeg_counted() -> None:
+    asm = FrameAssembler()
+    asm.feed(header(fmt=1, size=50))
+    assert asm.feed(b"\x00" * 50) is None
+    assert asm.stats.dropped_corrupt == 1
+
+
+async def test_stream_over_tcp_skips_other_functions_and_reconnects() -> None:
+    img = (np.arange(W * H) % 256).astype(np.uint8).reshape(H, W)
+    connections = 0
+
+    async def serve(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        nonlocal connections
+        connections += 1
+        writer.write(cpx_packet(b"console text", function=2))  # interleaved console traffic
+        writer.write(cpx_packet(header()))
+        parts = chunks(img.tobytes())
+        for i, c in enumerate(parts):
+            writer.write(cpx_packet(c, last=i == len(parts) - 1))
+        if connections == 1:
+            writer.write(cpx_packet(header()) + cpx_packet(bytes(10)))  # dies mid-frame
+        await writer.drain()
+        writer.close()
+
+    server = await asyncio.start_server(serve, "127.0.0.1", 0)
+    port = server.sockets[0].getsockname()[1]
+    stream = ImageStream("127.0.0.1", port, reconnect_backoff_s=(0.05, 0.1), read_timeout_s=1.0)
+    got = []
+
+    async def consume() -> None:
+        async for frame in stream.frames():
+            got.append(frame)
+            if len(got) == 2:
+                return
+
+    async with server:
+        await asyncio.wait_for(consume(), 10)
+    assert all(np.array_equal(f.image, img) for f in got)
+    assert connections == 2 and stream.stats.reconnects >= 1
+    assert stream.stats.dropped_truncated == 1  # the partial frame died with its connection, counted once
+
+
+async def test_connect_failure_is_retried_not_raised() -> None:
+    stream = ImageStream("127.0.0.1", 1, connect_timeout_s=0.2, reconnect_backoff_s=(0.05, 0.05))
+    agen = stream.frames()
+    with pytest.raises(asyncio.TimeoutError):
+        await asyncio.wait_for(agen.__anext__(), 0.5)
+    assert stream.stats.last_problem is not None and "connect" in stream.stats.last_problem
