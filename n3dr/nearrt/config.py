@@ -1,4 +1,7 @@
-"""Near-RT preprocessing and SfM configuration (owned by ``n3dr.nearrt``)."""
+"""Near-RT preprocessing and SfM configuration (owned by ``n3dr.nearrt``).
+
+Import-light on purpose (pydantic only): ``n3dr --help`` and every config load import it.
+"""
 
 from __future__ import annotations
 
@@ -16,14 +19,21 @@ class PreprocessConfig(Section):
 
     steps: list[PreprocessStep] = Field(
         default_factory=lambda: ["unsharp", "highpass", "equalize", "gamma"],
-        description="Ordered preprocessing steps.",
+        description="Ordered preprocessing steps (empty list: none).",
+    )
+    color_mode: Literal["bw", "rgb"] = Field(
+        "bw", description="Work on greyscale (bw) or colour (rgb) images; SIFT always sees grey."
     )
     unsharp_sigma_px: float = Field(1.5, gt=0.0, description="Gaussian sigma of unsharp masking, pixels.")
     unsharp_amount: float = Field(1.0, ge=0.0, description="Strength of unsharp masking.")
-    highpass_strength: float = Field(0.3, ge=0.0, description="Weight of the high-pass sharpening kernel.")
+    highpass_strength: float = Field(0.3, ge=0.0, description="Weight of the 3x3 Laplacian high-pass sharpening.")
     clahe_clip_limit: float = Field(2.0, gt=0.0, description="CLAHE contrast clip limit.")
-    clahe_tile_px: int = Field(8, ge=2, description="CLAHE tile grid size.")
-    gamma: float = Field(1.0, gt=0.0, description="Gamma correction exponent (1 = none).")
+    clahe_tile_px: int = Field(8, ge=2, description="CLAHE tile grid size (tiles per side).")
+    gamma: float = Field(1.0, gt=0.0, description="Gamma correction exponent (1 = none; <1 brightens).")
+    background_threshold: float = Field(
+        12.0, ge=0.0, le=255.0,
+        description="Background removal: grey-level distance to the border median below which a pixel is background.",
+    )
 
 
 class SfmConfig(Section):
@@ -31,13 +41,61 @@ class SfmConfig(Section):
 
     workers: int = Field(4, ge=1, le=64, description="Feature-extraction/matching worker processes.")
     max_image_size_px: int = Field(640, ge=64, description="Longest image side fed to SIFT.")
-    max_num_features: int = Field(4096, ge=64, description="SIFT features kept per image.")
+    max_num_features: int = Field(1024, ge=64, description="SIFT features kept per image.")
+    sift_first_octave: int = Field(
+        -1, ge=-1, le=2, description="SIFT first octave (-1 upsamples 2x: more features on ~320 px images)."
+    )
+    sift_peak_threshold: float = Field(
+        0.004, gt=0.0, description="SIFT DoG peak threshold (COLMAP default 0.0067; lower finds more on low texture)."
+    )
+    min_features: int = Field(40, ge=8, description="Images with fewer SIFT features are skipped as featureless.")
+    blank_std_max: float = Field(
+        2.0, ge=0.0, description="Images whose grey-level standard deviation is below this are skipped as blank."
+    )
+    black_mean_max: float = Field(6.0, ge=0.0, description="Images whose mean grey level is below this are skipped as black.")
     match_neighbors: int = Field(8, ge=1, description="Nearest images by UAV position matched against each new image.")
     match_recent: int = Field(4, ge=0, description="Most recent images also matched against each new image.")
+    match_recent_no_prior: int = Field(
+        10, ge=1, description="Without a position prior: most recent images matched against a new image."
+    )
+    match_loop_stride: int = Field(
+        3, ge=1, description="Without a position prior: every n-th older image is also matched (loop closure)."
+    )
+    match_loop_max: int = Field(12, ge=0, description="Without a position prior: at most this many loop-closure candidates.")
+    verify_max_error_px: float = Field(4.0, gt=0.0, description="RANSAC threshold of two-view verification, pixels.")
+    verify_min_inliers: int = Field(15, ge=5, description="Minimum verified matches for an image pair to count.")
+    init_min_num_inliers: int = Field(50, ge=10, description="Bootstrap: minimum inliers of the initial image pair.")
+    init_min_tri_angle_deg: float = Field(
+        4.0, gt=0.0, description="Bootstrap from the two UAVs' front images: minimum triangulation angle (10 cm apart at 1 m is ~6 deg)."
+    )
+    init_auto_min_tri_angle_deg: float = Field(
+        12.0, gt=0.0, description="Bootstrap from any pair (no two-UAV front pair): minimum triangulation angle (COLMAP: 16)."
+    )
+    abs_pose_min_num_inliers: int = Field(20, ge=6, description="Registration: minimum PnP inliers.")
+    max_reg_trials: int = Field(4, ge=1, description="Registration attempts of one image before it is reported unregistered.")
+    global_refine_growth: float = Field(
+        1.3, gt=1.0, description="Global bundle adjustment after a merge once the model has grown by this factor."
+    )
+    inline_global_max_images: int = Field(
+        40, ge=0, description="Up to this model size global BA runs as soon as the model has grown enough; beyond, after a merge."
+    )
     idle_merge_s: float = Field(5.0, gt=0.0, description="Merge when no image has arrived for this long.")
+    merge_every_images: int = Field(
+        45, ge=2, description="Replays without sections (image folders): a section every this many images (paper: ~45)."
+    )
+    merge_timeout_s: float = Field(300.0, gt=0.0, description="A merge waiting longer than this for its images fails with an error.")
+    max_pending_frames: int = Field(512, ge=8, description="Bound of frames in flight in the pipeline (submit waits when full).")
+    job_retries: int = Field(2, ge=0, description="Times a job is resubmitted after its worker process died.")
     use_pose_priors: bool = Field(True, description="Use UAV positions as pose priors (metric, world-frame model).")
     prior_std_m: float = Field(0.1, gt=0.0, description="Standard deviation of the position priors, metres.")
-    camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = Field(
-        "PINHOLE", description="COLMAP camera model for the UAV cameras."
+    break_min_registered_ratio: float = Field(
+        0.5, ge=0.0, le=1.0, description="The model counts as broken when fewer of the ingested images are registered."
     )
+    break_max_prior_error_m: float = Field(
+        0.5, gt=0.0, description="The model counts as broken when the median camera-to-prior distance exceeds this."
+    )
+    camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = Field(
+        "PINHOLE", description="COLMAP camera model for cameras with known intrinsics."
+    )
+    refine_known_intrinsics: bool = Field(False, description="Let bundle adjustment refine known (calibrated) intrinsics.")
     preprocess: PreprocessConfig = Field(default_factory=PreprocessConfig, description="Image preprocessing chain.")

@@ -167,6 +167,63 @@ def _load_mask(root: Path, frame: dict) -> np.ndarray | None:
     return m > 127
 
 
+def _intrinsics(g: dict, w: int, h: int, where: str) -> CameraIntrinsics:
+    """Intrinsics of an image of size (w, h) from transforms.json keys (global merged with frame)."""
+    W, H = int(g.get("w", w)), int(g.get("h", h))
+    if "fl_x" in g:
+        fx = float(g["fl_x"])
+        fy = float(g.get("fl_y", fx))
+    elif "camera_angle_x" in g:
+        fx = 0.5 * W / math.tan(0.5 * float(g["camera_angle_x"]))
+        fy = fx if "camera_angle_y" not in g else 0.5 * H / math.tan(0.5 * float(g["camera_angle_y"]))
+    else:
+        raise InputError(f"{where}: no intrinsics (fl_x or camera_angle_x)")
+    # intrinsics refer to (W, H); the image itself may be downscaled
+    fx, fy = fx * w / W, fy * h / H
+    cx = float(g.get("cx", W / 2.0)) * w / W
+    cy = float(g.get("cy", H / 2.0)) * h / H
+    dist = tuple(float(g.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2"))
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy, *dist)) or fx <= 0 or fy <= 0:
+        raise InputError(f"{where}: intrinsics must be finite with positive focal lengths")
+    return CameraIntrinsics(w, h, fx, fy, cx, cy, dist)  # type: ignore[arg-type]
+
+
+def load_cameras(json_path: Path) -> tuple[np.ndarray, list[CameraIntrinsics], list[str]]:
+    """Cameras of a transforms.json without reading images: poses (N, 4, 4) OpenCV, intrinsics, file paths.
+
+    Image sizes come from ``w``/``h`` (global or per frame), else from the image file if it exists.
+    """
+    json_path = Path(json_path)
+    try:
+        meta = json.loads(json_path.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise InputError(f"cannot read {json_path}: {e}") from e
+    frames = meta.get("frames") if isinstance(meta, dict) else None
+    if not isinstance(frames, list) or not frames:
+        raise InputError(f"{json_path} has no frames")
+    poses, cams, files = [], [], []
+    for i, fr in enumerate(frames):
+        where = f"{json_path} frame {i}"
+        if not isinstance(fr, dict) or "transform_matrix" not in fr:
+            raise InputError(f"{where} lacks transform_matrix")
+        g = {**meta, **fr}
+        if "w" in g and "h" in g:
+            w, h = int(g["w"]), int(g["h"])
+        else:
+            try:
+                img, _ = _read_image(_resolve_image(json_path.parent, str(fr.get("file_path", ""))))
+            except InputError as e:
+                raise InputError(f"{where}: no w/h and no readable image to take the size from") from e
+            h, w = img.shape[:2]
+        T = np.asarray(fr["transform_matrix"], dtype=np.float64)
+        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            raise InputError(f"{where}: transform_matrix must be a finite 4x4 matrix")
+        poses.append(opengl_to_opencv(T))
+        cams.append(_intrinsics(g, w, h, where))
+        files.append(str(fr.get("file_path", f"frame_{i:05d}")))
+    return np.stack(poses), cams, files
+
+
 def load_transforms(json_path: Path, max_width_px: int | None = None) -> ImageSet:
     """Load a nerfstudio / instant-NGP transforms.json (OpenGL poses → OpenCV)."""
     json_path = Path(json_path)
@@ -184,22 +241,7 @@ def load_transforms(json_path: Path, max_width_px: int | None = None) -> ImageSe
             raise InputError(f"{json_path} frame {i} lacks file_path or transform_matrix")
         img, alpha = _read_image(_resolve_image(root, fr["file_path"]))
         h, w = img.shape[:2]
-        g = {**meta, **fr}
-        if "fl_x" in g:
-            fx = float(g["fl_x"])
-            fy = float(g.get("fl_y", fx))
-        elif "camera_angle_x" in g:
-            fx = 0.5 * w / math.tan(0.5 * float(g["camera_angle_x"]))
-            fy = fx if "camera_angle_y" not in g else 0.5 * h / math.tan(0.5 * float(g["camera_angle_y"]))
-        else:
-            raise InputError(f"{json_path} frame {i}: no intrinsics (fl_x or camera_angle_x)")
-        W, H = int(g.get("w", w)), int(g.get("h", h))
-        if (W, H) != (w, h):  # intrinsics refer to (W, H); the image file may be downscaled
-            fx, fy = fx * w / W, fy * h / H
-        cx = float(g.get("cx", W / 2.0)) * w / W
-        cy = float(g.get("cy", H / 2.0)) * h / H
-        dist = tuple(float(g.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2"))
-        cam = CameraIntrinsics(w, h, fx, fy, cx, cy, dist)  # type: ignore[arg-type]
+        cam = _intrinsics({**meta, **fr}, w, h, f"{json_path} frame {i}")
         T = np.asarray(fr["transform_matrix"], dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise InputError(f"{json_path} frame {i}: transform_matrix must be a finite 4x4 matrix")

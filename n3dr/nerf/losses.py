@@ -34,7 +34,7 @@ def interlevel_loss(final_edges: Tensor, final_weights: Tensor, prop_edges: list
     w = final_weights.detach()
     t0, t1 = final_edges[:, :-1].detach(), final_edges[:, 1:].detach()
     total = final_weights.new_zeros(())
-    for e, pw in zip(prop_edges, prop_weights):
+    for e, pw in zip(prop_edges, prop_weights, strict=True):
         bound = outer_bound(t0, t1, e.detach(), pw)
         total = total + torch.mean(torch.sum(torch.clamp(w - bound, min=0.0) ** 2 / (w + eps), dim=-1))
     return total

@@ -74,9 +74,9 @@ def pdf_edges(edges: Tensor, weights: Tensor, n: int, *, jitter: bool = False, p
     return torch.sort(out.detach(), dim=-1).values
 
 
-def anneal_weights(weights: Tensor, step: int, anneal_steps: int, slope: float = 10.0) -> Tensor:
-    """Proposal weight annealing ``w ** a`` with ``a = b x / ((b - 1) x + 1)``, x = step / anneal_steps."""
-    x = min(max(step / max(anneal_steps, 1), 0.0), 1.0)
+def anneal_weights(weights: Tensor, progress: float, anneal_progress: float, slope: float = 10.0) -> Tensor:
+    """Proposal weight annealing ``w ** a``, ``a = b x / ((b - 1) x + 1)``, x = progress / anneal_progress."""
+    x = min(max(progress / max(anneal_progress, 1e-9), 0.0), 1.0)
     a = (slope * x) / ((slope - 1.0) * x + 1.0)
     return weights**a if a < 1.0 else weights
 

@@ -6,7 +6,8 @@ circle for every UAV and three timings (all at once, or one UAV holding until th
 arrived), samples the resulting trajectories — including the slow orbits that follow — on a
 common time grid, and keeps the shortest one that (a) keeps every pair of UAVs at least
 ``min_separation_m`` apart at every sample (or, when they start closer, never closer than at
-the start and apart at the end), (b) stays inside the geofence, and (c) respects the speed and
+the start and apart at the end), (b) stays inside the geofence (a UAV starting below it, on the floor, may climb in to its
+first waypoint), and (c) respects the speed and
 yaw-rate limits (true by construction of the waypoint durations, re-checked on the samples).
 The first candidate with such a plan wins (:func:`assign`).
 """
@@ -76,6 +77,17 @@ def travel_m(state: UavState, k: int, geom: OrbitGeometry) -> float:
     return float(np.linalg.norm(entry - p)) + arc
 
 
+def _fence_ok(tr: Trajectory, pos: np.ndarray, times: np.ndarray, limits: Limits) -> bool:
+    """Every sample inside the geofence — except, for a UAV that starts outside it (on the
+    floor below the fence), the climb to its first waypoint."""
+    inside = inside_geofence(pos, limits)
+    if not inside_geofence(np.asarray([tr.start_m]), limits)[0] and tr.waypoints:
+        if not inside_geofence(np.asarray([tr.waypoints[0].position_m]), limits)[0]:
+            return False
+        inside |= times <= tr.delay_s + tr.waypoints[0].duration_s
+    return bool(inside.all())
+
+
 def _separation_ok(d: np.ndarray, sep: float) -> bool:
     if not np.isfinite(d).any():
         return True
@@ -112,7 +124,7 @@ def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeom
             times = time_grid(trajs, limits, tail_s=_TAIL_S)
             sampled = [sample_trajectory(tr, times, geom, centroid_m, limits) for tr in trajs]
             pos = [p for p, _ in sampled]
-            if not all(inside_geofence(p, limits).all() for p in pos):
+            if not all(_fence_ok(tr, p, times, limits) for tr, p in zip(trajs, pos, strict=True)):
                 continue
             d = min_pairwise_distance(pos)
             if u > 1 and not _separation_ok(d, limits.min_separation_m):

@@ -3,11 +3,15 @@
 Pipeline on one sparse cloud (world frame, z up, metres):
 
 1. drop non-finite rows; optional floor cut (``planning.remove_below_z_m``);
-2. C_obj: configured, or estimated robustly (:func:`estimate_centroid`);
+2. C_obj: configured, or estimated robustly (:func:`estimate_centroid`, iterated medians);
 3. keep the points within R_filter of C_obj (:func:`radius_mask`);
 4. open3d DBSCAN; keep the object's cluster — the largest one, ties broken by the
-   cluster mean nearest C_obj (:func:`object_cluster_mask`);
-5. normals: the cloud's own, else estimated with open3d; both are oriented away from C_obj;
+   cluster mean nearest C_obj (:func:`object_cluster_mask`); with an "auto" centroid, C_obj
+   is then re-estimated from that cluster: x, y where its normals converge
+   (:func:`normal_axis_centre`), z the middle of its trimmed height range (:func:`box_centre`) —
+   a sector still missing from the cloud does not pull this towards the seen side;
+5. normals: the cloud's own, else estimated with open3d; both are oriented away from C_obj
+   (done before the re-estimate of step 4, and again after it);
 6. the orbit is divided into ``slices`` fixed angular segments (by the azimuth about the
    object, equivalently by the yaw of a UAV that looks at it: ψ = azimuth + π), grouped into
    R regions of consecutive slices;
@@ -18,8 +22,8 @@ Pipeline on one sparse cloud (world frame, z up, metres):
    ``planning.max_incidence_deg``;
 8. S_k = |C_k|, the number of visible points of region k (:func:`algorithm1_scores`).
 
-The gain policy's coverage (:func:`direction_coverage`) bins outward normals on a Fibonacci
-sphere and counts, per bin, the points that are well triangulated (when camera centres are
+The gain policy's coverage (:func:`direction_coverage`) bins the directions from C_obj to the
+points on a Fibonacci sphere and counts, per bin, the points that are well triangulated (when camera centres are
 given: ≥ ``gain_min_track`` facing cameras whose rays spread ≥ ``gain_min_triangulation_deg``).
 """
 
@@ -113,7 +117,9 @@ class PreparedCloud:
 
 
 def as_cloud(points_m: np.ndarray, normals: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
-    """Check shapes and drop non-finite rows. Returns ``(points (N', 3), normals (N', 3) | None)``.
+    """Check shapes and drop non-finite points. Returns ``(points (N', 3), normals (N', 3) | None)``.
+
+    Normals with any zero or non-finite row are discarded as a whole (they get estimated).
 
     Raises :class:`InputError` when the arrays are not (N, 3) or disagree in length.
     """
@@ -130,13 +136,14 @@ def as_cloud(points_m: np.ndarray, normals: np.ndarray | None = None) -> tuple[n
         if n.shape != p.shape:
             raise InputError(f"normals shape {n.shape} does not match points shape {p.shape}")
     ok = np.isfinite(p).all(axis=1)
-    if n is not None:
-        ok &= np.isfinite(n).all(axis=1)
-        ok &= np.linalg.norm(n, axis=1) > 1e-9 if len(n) else ok
     p = p[ok]
     if n is not None:
         n = n[ok]
-        n = n / np.linalg.norm(n, axis=1, keepdims=True) if len(n) else n
+        norm = np.linalg.norm(n, axis=1)
+        if not (np.isfinite(norm).all() and (norm > 1e-9).all()):
+            n = None  # unusable normals (zeros, NaN): estimate them all rather than lose points
+        else:
+            n = n / norm[:, None]
     return p, n
 
 
@@ -166,6 +173,50 @@ def estimate_centroid(points_m: np.ndarray, orbit_center_m: np.ndarray, orbit_ra
             break
         c = c_new
     return c
+
+
+def box_centre(points_m: np.ndarray, trim_pct: float = 1.0) -> np.ndarray:
+    """(3,) centre of the trimmed axis-aligned bounding box of ``points_m`` (N, 3).
+
+    Used as C_obj of the object cluster: unlike the mean or the median it does not move
+    towards the seen side when a sector of the object is still missing from the cloud.
+    """
+    lo = np.percentile(points_m, trim_pct, axis=0)
+    hi = np.percentile(points_m, 100.0 - trim_pct, axis=0)
+    return 0.5 * (lo + hi)
+
+
+def normal_axis_centre(points_m: np.ndarray, normals: np.ndarray, trim: float = 0.2, min_points: int = 30) -> np.ndarray | None:
+    """(2,) horizontal point closest (least squares) to the lines through the points along their normals.
+
+    For a roughly star-shaped object the side normals converge on its vertical axis, so this
+    estimate does not move when a sector of the object is still missing (unlike the mean, the
+    median or the box centre). Each line is weighted by the squared horizontal length of its
+    normal (the top and bottom hardly count); the ``trim`` fraction of lines farthest from the
+    first solution is dropped and the system solved again. None when the lines do not fix a
+    point (fewer than ``min_points`` usable normals, or all of them parallel).
+    """
+    p = np.asarray(points_m, dtype=float)[:, :2]
+    n = np.asarray(normals, dtype=float)[:, :2]
+    w = np.einsum("ij,ij->i", n, n)
+    use = w > 0.25  # normals within 60 degrees of horizontal
+    if use.sum() < min_points:
+        return None
+    p, n, w = p[use], n[use] / np.sqrt(w[use])[:, None], w[use]
+    keep = np.ones(len(p), dtype=bool)
+    x = None
+    for _ in range(2):
+        P = np.eye(2)[None] - n[keep, :, None] * n[keep, None, :]  # (k, 2, 2) projectors off each line
+        A = (w[keep, None, None] * P).sum(axis=0)
+        b = np.einsum("k,kij,kj->i", w[keep], P, p[keep])
+        ev = np.linalg.eigvalsh(A)
+        if ev[0] <= 1e-4 * ev[1] or ev[1] <= 0:
+            return None
+        x = np.linalg.solve(A, b)
+        d = p - x
+        resid = np.linalg.norm(d - np.einsum("ij,ij->i", d, n)[:, None] * n, axis=1)
+        keep = resid <= np.quantile(resid, 1.0 - trim)
+    return x
 
 
 def radius_mask(points_m: np.ndarray, centroid_m: np.ndarray, r_filter_m: float) -> np.ndarray:
@@ -256,6 +307,12 @@ def prepare_cloud(
     p, n = p[obj], (n[obj] if n is not None else None)
     counts["object"] = len(p)
     n = estimate_normals(p, c, normal_radius_m, normal_max_nn) if n is None else orient_outward(p, n, c)
+    if geom.centroid_m is None and len(p):
+        c = box_centre(p)
+        xy = normal_axis_centre(p, n)
+        if xy is not None and np.linalg.norm(xy - c[:2]) <= r_filter_m:
+            c = np.array([xy[0], xy[1], c[2]])
+        n = orient_outward(p, n, c)
     return PreparedCloud(points_m=p, normals=n, centroid_m=c, counts=counts)
 
 
@@ -388,15 +445,26 @@ class DirectionCoverage:
 
 
 def direction_coverage(prepared: PreparedCloud, geom: OrbitGeometry, good: np.ndarray, *, n_bins: int, min_points_per_bin: int, max_incidence_deg: float) -> DirectionCoverage:
-    """Coverage as the fraction of object-surface directions seen by enough good points."""
+    """Coverage as the fraction of object-surface directions seen by enough good points.
+
+    A surface direction is the unit vector from C_obj to a surface point (the object is taken
+    as star-shaped about C_obj, so every direction has surface), binned on a Fibonacci sphere
+    of ``n_bins`` directions. Bin d is observable from region k by the visibility rule applied
+    to a point at C_obj with normal d, and only if it is not lower than the lowest direction
+    of the object's points (below that the object meets the floor, nothing can be seen).
+    """
     dirs = fibonacci_directions(n_bins)
     counts = np.zeros(n_bins, dtype=int)
-    if len(prepared.points_m):
-        b = np.argmax(prepared.normals @ dirs.T, axis=1)
-        counts = np.bincount(b[np.asarray(good, dtype=bool)], minlength=n_bins)
-    # a bin behaves like a surface point at C_obj + ε·d with normal d
     c = prepared.centroid_m
     observable = visibility(c + 1e-3 * dirs, dirs, c, geom, max_incidence_deg)
+    if len(prepared.points_m):
+        u = prepared.points_m - c
+        u /= np.linalg.norm(u, axis=1, keepdims=True) + 1e-12
+        b = np.argmax(u @ dirs.T, axis=1)
+        counts = np.bincount(b[np.asarray(good, dtype=bool)], minlength=n_bins)
+        half_bin = np.sqrt(4.0 / n_bins)  # ~ angular radius of a bin (rad)
+        lowest = float(np.arcsin(np.clip(u[:, 2].min(), -1.0, 1.0)))
+        observable &= (np.arcsin(np.clip(dirs[:, 2], -1.0, 1.0)) >= lowest - half_bin)[None, :]
     deficit = 1.0 - np.minimum(counts / float(min_points_per_bin), 1.0)
     covered = counts >= min_points_per_bin
     n_obs = observable.sum(axis=1)

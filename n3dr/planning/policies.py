@@ -18,11 +18,20 @@ to a distinct region through :mod:`n3dr.planning.assignment` (safe, feasible pat
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from n3dr.planning.assignment import SafePlan, UavState, assign, current_region, plan_paths, ranked_tuples, travel_m
+from n3dr.planning.assignment import (
+    SafePlan,
+    UavState,
+    assign,
+    current_region,
+    plan_paths,
+    ranked_tuples,
+    travel_m,
+)
 from n3dr.planning.coverage import (
     CoverageInput,
     OrbitGeometry,
@@ -149,7 +158,10 @@ class CoverageDecision:
     def to_json(self) -> dict:
         """The ``n3dr plan --json`` object (rounded so that output is stable)."""
         return {
-            "regions": [{"index": r.index, "score": _num(r.score), "center": [round(v, 6) for v in r.center_m]} for r in self.regions],
+            "regions": [
+                {"index": r.index, "score": round(float(r.score), 6) if self.policy == "gain" else int(r.score), "center": [round(v, 6) for v in r.center_m]}
+                for r in self.regions
+            ],
             "terminate": bool(self.terminate),
             "waypoints": [
                 {"uav": p.uav, "region": p.region, "position": [round(v, 6) for v in p.position_m], "yaw_rad": round(p.yaw_rad, 6)}
@@ -169,10 +181,6 @@ class CoverageDecision:
             min_separation_m=None if self.min_separation_m is None or not np.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
         )
         return rec
-
-
-def _num(v: float) -> float | int:
-    return int(v) if float(v).is_integer() else round(float(v), 6)
 
 
 def _prepare(inp: CoverageInput, s: PlannerSettings) -> PreparedCloud:
@@ -277,8 +285,6 @@ def decide(
 
 def _gain_candidates(observable: np.ndarray, deficit: np.ndarray, states: list[UavState], g: OrbitGeometry, offset_m: float) -> list[tuple[int, ...]]:
     """Region tuples sorted by expected gain per metre (bins seen by two chosen regions count once)."""
-    import itertools
-
     trav = np.array([[travel_m(s, k, g) for k in range(g.regions)] for s in states])
     scored = []
     for t in itertools.permutations(range(g.regions), len(states)):

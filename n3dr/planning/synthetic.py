@@ -54,25 +54,35 @@ def clutter(n_floor: int, n_floaters: int, *, seed: int = 1, floor_ring_m: tuple
     return np.concatenate([floor, floaters])
 
 
-def observed_points(points_m: np.ndarray, normals: np.ndarray, cameras_m: np.ndarray, *, max_incidence_deg: float = 70.0, min_views: int = 2, min_spread_deg: float = 4.0) -> np.ndarray:
+def observed_points(points_m: np.ndarray, normals: np.ndarray, cameras_m: np.ndarray, *, max_incidence_deg: float = 70.0, min_views: int | np.ndarray = 2, min_spread_deg: float = 4.0) -> np.ndarray:
     """(N,) bool: surface points an SfM run would triangulate from cameras at ``cameras_m`` (M, 3).
 
     A camera sees a point when the point's normal is within ``max_incidence_deg`` of the ray
     (convex object: no other occlusion); a point is triangulated when ≥ ``min_views`` cameras
-    see it and their rays spread by ≥ ``min_spread_deg``. A crude, deterministic stand-in for
+    see it and the azimuths of their rays span ≥ ``min_spread_deg``. ``min_views`` may be an
+    (N,) array (texture-poor surface needs more views, see :func:`texture_min_views`). A crude, deterministic stand-in for
     sparse SfM used only by the synthetic benchmark.
     """
     cams = np.asarray(cameras_m, dtype=float).reshape(-1, 3)
-    if len(cams) < min_views:
+    if len(cams) < np.min(min_views):
         return np.zeros(len(points_m), dtype=bool)
     rays = cams[None, :, :] - points_m[:, None, :]
     rays /= np.linalg.norm(rays, axis=2, keepdims=True)
     facing = np.einsum("nmk,nk->nm", rays, normals) > np.cos(np.deg2rad(max_incidence_deg))
     enough = facing.sum(axis=1) >= min_views
-    # spread: angle between the two facing rays farthest apart in azimuth (2-ray check is enough here)
-    big = np.where(facing[..., None], rays, np.nan)
-    az = np.arctan2(big[..., 1], big[..., 0])
-    with np.errstate(all="ignore"):
-        spread = np.nanmax(az, axis=1) - np.nanmin(az, axis=1)
-    spread = np.where(spread > np.pi, 2 * np.pi - spread, spread)
-    return enough & (np.nan_to_num(spread) >= np.deg2rad(min_spread_deg))
+    # spread: azimuth range of the facing rays (the orbit is one ring, so azimuth is what varies)
+    az = np.arctan2(rays[..., 1], rays[..., 0])  # (n, M)
+    ref = np.where(facing, az, 0.0)[np.arange(len(az)), np.argmax(facing, axis=1)]  # one facing ray per point
+    rel = (az - ref[:, None] + np.pi) % (2 * np.pi) - np.pi  # relative to it, in (-pi, pi]
+    hi = np.where(facing, rel, -np.inf).max(axis=1)
+    lo = np.where(facing, rel, np.inf).min(axis=1)
+    spread = np.where(enough, hi - lo, 0.0)
+    return enough & (spread >= np.deg2rad(min_spread_deg))
+
+
+def texture_min_views(points_m: np.ndarray, center_m, poor_azimuth_rad: float, *, best: int = 3, worst: int = 9) -> np.ndarray:
+    """(N,) views a point needs to be triangulated: ``best`` on the textured side, ``worst`` on the
+    texture-poor side facing ``poor_azimuth_rad`` (a raised-cosine blend in between)."""
+    d = np.asarray(points_m)[:, :2] - np.asarray(center_m, dtype=float)[:2]
+    t = 0.5 * (1.0 + np.cos(np.arctan2(d[:, 1], d[:, 0]) - poor_azimuth_rad))
+    return np.round(best + (worst - best) * t).astype(int)

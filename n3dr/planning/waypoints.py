@@ -14,7 +14,7 @@ separation check samples them on a common time grid (:func:`sample_trajectory`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -177,7 +177,7 @@ def slow_orbit_waypoints(geom: OrbitGeometry, azimuth_rad: float, amplitude_rad:
     """
     if amplitude_rad <= 1e-6:
         return []
-    slow = Limits(**{**limits.__dict__, "max_speed_mps": min(limits.slow_orbit_speed_mps, limits.max_speed_mps)})
+    slow = replace(limits, max_speed_mps=min(limits.slow_orbit_speed_mps, limits.max_speed_mps))
     n = max(1, int(np.ceil(amplitude_rad / limits.waypoint_spacing_rad)))
     steps = [amplitude_rad * (i + 1) / n for i in range(n)]
     az = steps + [amplitude_rad - s for s in steps] + [-s for s in steps] + [-amplitude_rad + s for s in steps]

@@ -10,8 +10,9 @@ from n3dr.configbase import Section
 
 
 class FaultsConfig(Section):
-    """Scripted faults injected by the virtual lab."""
+    """Scripted faults injected by the virtual lab. Times are simulation seconds since the lab started."""
 
+    uavs: list[int] | None = Field(None, description="Indices of the UAVs the faults apply to (None: all of them).")
     radio_loss_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of CRTP datagrams dropped in each direction.")
     link_drop_at_s: float | None = Field(None, ge=0.0, description="Simulation time at which the radio link drops (None: never).")
     link_drop_duration_s: float | None = Field(None, gt=0.0, description="How long the link stays down; None means for good.")
@@ -45,4 +46,11 @@ class SimConfig(Section):
     hover_drift_std_m: float = Field(0.005, ge=0.0, description="Standard deviation of hover position wobble.")
     battery_full_v: float = Field(4.2, gt=3.0, le=4.4, description="Battery voltage at take-off from full.")
     real_time_factor: float = Field(1.0, gt=0.0, le=20.0, description="Simulation speed relative to the wall clock.")
+    physics_rate_hz: float = Field(100.0, ge=50.0, le=1000.0, description="Rate of the flight model, estimator and log scheduler (simulation time).")
+    require_arming: bool = Field(False, description="Motors need an explicit arming request (Brushless builds); the CF 2.1 auto-arms.")
+    camera_exposure_s: float = Field(0.008, gt=0.0, le=0.1, description="Exposure time used for motion blur.")
+    camera_exposure_gain: float = Field(1.0, gt=0.0, le=4.0, description="Brightness gain of the simulated sensor.")
+    jpeg_quality: int = Field(85, ge=10, le=100, description="JPEG quality when camera_format is jpeg.")
+    truth_dir: str | None = Field(None, description="Folder the lab writes ground truth into (object.ply, frames.jsonl); None: none.")
+    write_truth_images: bool = Field(False, description="Also save every served image under truth_dir/images (debugging).")
     faults: FaultsConfig = Field(default_factory=FaultsConfig, description="Scripted faults.")

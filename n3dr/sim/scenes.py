@@ -296,7 +296,7 @@ def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
     parts = []
     h, r = ROOM_HEIGHT_M, ROOM_HALF_M
     fv, ft = box_mesh(np.array([-r, -r, -0.01]), np.array([r, r, 0.0]))
-    floor_tex = speckle_texture(tex_px, rng, base_rgb=(0.55, 0.45, 0.35), contrast=0.6, octaves_px=(8, 16, 40, 120),
+    floor_tex = speckle_texture(tex_px, rng, base_rgb=(0.45, 0.38, 0.3), contrast=0.45, octaves_px=(8, 16, 40, 120),
                                 dots=tex_px // 4, dot_radius_px=(4, 10))
     top = [t for t in ft if np.allclose(fv[t][:, 2], 0.0)]
     ft = np.array(top, np.int32)
@@ -310,7 +310,7 @@ def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
     ]
     for k, (lo, hi) in enumerate(walls):
         v, t = box_mesh(lo, hi)
-        tex = speckle_texture(tex_px, rng, base_rgb=bases[k], contrast=0.7, octaves_px=(8, 20, 60, 150),
+        tex = speckle_texture(tex_px, rng, base_rgb=tuple(0.8 * b for b in bases[k]), contrast=0.4, octaves_px=(8, 20, 60, 150),
                               dots=tex_px // 4, dot_radius_px=(5, 14))
         parts.append(TexturedMesh(f"wall{k}", v, t, box_uvs(v, t, 2 * r), tex))
     return parts
@@ -334,7 +334,7 @@ def _place_object(verts: np.ndarray) -> tuple[np.ndarray, float]:
 def _object_speckle(rng: np.random.Generator, size_px: int = 1024) -> np.ndarray:
     """Print speckle for a texture spanning ~0.5 m: features from ~5 mm (a pixel at 1 m) to ~5 cm."""
     f = size_px / 1024
-    return speckle_texture(size_px, rng, base_rgb=(0.55, 0.5, 0.45), contrast=0.9,
+    return speckle_texture(size_px, rng, base_rgb=(0.85, 0.8, 0.7), contrast=1.0,
                            octaves_px=tuple(int(o * f) for o in (10, 20, 40, 100)),
                            dots=size_px // 2, dot_radius_px=(int(6 * f), int(14 * f)), saturation=0.6)
 

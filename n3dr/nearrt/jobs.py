@@ -1,0 +1,154 @@
+"""Small picklable dataclasses the near-RT processes exchange (no pycolmap here).
+
+Workers receive paths and these records and return these records; features and
+matches travel through files (``.npz`` / ``.pkl`` under the SfM work folder) and only
+the owner process writes them into the COLMAP database.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from n3dr.geometry import CameraIntrinsics
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """A COLMAP camera: model name, size and parameters; ``known`` = calibrated (kept fixed)."""
+
+    model: str
+    width: int
+    height: int
+    params: tuple[float, ...]
+    known: bool
+
+    @staticmethod
+    def from_intrinsics(cam: CameraIntrinsics, model: str = "PINHOLE") -> CameraSpec:
+        """COLMAP parameters of ``cam`` in ``model`` (SIMPLE_* use the mean focal length)."""
+        f = 0.5 * (cam.fx + cam.fy)
+        k1, k2, p1, p2 = cam.dist
+        params: tuple[float, ...]
+        if model == "SIMPLE_PINHOLE":
+            params = (f, cam.cx, cam.cy)
+        elif model == "PINHOLE":
+            params = (cam.fx, cam.fy, cam.cx, cam.cy)
+        elif model == "SIMPLE_RADIAL":
+            params = (f, cam.cx, cam.cy, k1)
+        elif model == "OPENCV":
+            params = (cam.fx, cam.fy, cam.cx, cam.cy, k1, k2, p1, p2)
+        else:
+            raise ValueError(f"unsupported camera model {model!r}")
+        return CameraSpec(model, int(cam.width), int(cam.height), tuple(float(p) for p in params), True)
+
+    @staticmethod
+    def unknown(width: int, height: int) -> CameraSpec:
+        """A guess for an uncalibrated camera: SIMPLE_RADIAL, f = 1.2 * max(w, h), refined by BA."""
+        f = 1.2 * max(width, height)
+        return CameraSpec("SIMPLE_RADIAL", int(width), int(height), (f, width / 2.0, height / 2.0, 0.0), False)
+
+    def key(self) -> tuple[Any, ...]:
+        return (self.model, self.width, self.height, self.params, self.known)
+
+
+@dataclass(frozen=True)
+class FeatureSettings:
+    """What a worker needs to preprocess, check and describe one image."""
+
+    preprocess: dict[str, Any]
+    max_image_size_px: int
+    max_num_features: int
+    first_octave: int
+    peak_threshold: float
+    min_features: int
+    blank_std_max: float
+    black_mean_max: float
+
+
+@dataclass(frozen=True)
+class ExtractJob:
+    key: str
+    """Image name in the model (path relative to the image root, POSIX)."""
+    image_path: str
+    feature_path: str
+    settings: FeatureSettings
+
+
+@dataclass(frozen=True)
+class FeatureResult:
+    key: str
+    feature_path: str | None
+    """``None`` when the image was skipped (see ``skip_reason``)."""
+    n_features: int
+    width: int
+    height: int
+    digest: str
+    """Hash of the decoded pixels (duplicate detection); empty when unreadable."""
+    skip_reason: str | None
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class MatchSettings:
+    max_error_px: float
+    min_inliers: int
+
+
+@dataclass(frozen=True)
+class MatchJob:
+    key: str
+    feature_path: str
+    camera: CameraSpec
+    others: tuple[tuple[str, str, CameraSpec], ...]
+    """(key, feature_path, camera) of each image to match the new one against."""
+    out_path: str
+    settings: MatchSettings
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    key: str
+    out_path: str
+    n_pairs: int
+    n_verified: int
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class ImageItem:
+    """One image handed to the owner: its features file, camera, UAV and optional prior."""
+
+    key: str
+    uav: int
+    feature_path: str
+    camera: CameraSpec
+    prior_m: tuple[float, float, float] | None
+
+
+@dataclass(frozen=True)
+class RegisterReport:
+    attempted: tuple[str, ...]
+    registered: tuple[str, ...]
+    given_up: tuple[str, ...]
+    """Images that failed ``max_reg_trials`` times (reported unregistered)."""
+    bootstrapped: bool
+    num_reg: int
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class MergeReport:
+    iteration: int
+    out_dir: str
+    num_images: int
+    """Images ingested into the database so far."""
+    num_reg: int
+    num_points: int
+    mean_reproj_error_px: float
+    aligned: str
+    """"priors" (Sim3 to the UAV positions), or "none"."""
+    prior_error_median_m: float | None
+    resolved_from_scratch: bool
+    reason: str
+    elapsed_s: float
+    registered: tuple[str, ...] = field(default_factory=tuple)

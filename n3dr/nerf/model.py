@@ -1,0 +1,202 @@
+"""The NeRF model: field + sampler (proposal networks or occupancy grid) + background + cameras.
+
+:meth:`NerfModel.render_rays` takes rays in the normalised scene frame and returns a
+:class:`RenderOutput`; :meth:`NerfModel.losses` turns it into the training loss terms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+from torch import Tensor, nn
+
+from n3dr.nerf import losses as L
+from n3dr.nerf.camera_opt import CameraOptimizer
+from n3dr.nerf.field import BackgroundModel, DensityField, NerfactoField
+from n3dr.nerf.presets import NerfParams
+from n3dr.nerf.renderer import composite, expected_depth, median_depth, render_weights
+from n3dr.nerf.samplers import (
+    OccupancyGrid,
+    anneal_weights,
+    compact_occupied,
+    inverse_unit_cube,
+    pdf_edges,
+    piecewise_edges,
+)
+
+
+@dataclass
+class RenderOutput:
+    """Per-ray outputs (R, ...) and what the losses need."""
+
+    rgb: Tensor  # (R, 3)
+    accumulation: Tensor  # (R,)
+    depth: Tensor  # (R,) median ray distance, normalised units
+    expected_depth: Tensor  # (R,)
+    weights: Tensor  # (R, S)
+    t0: Tensor  # (R, S)
+    t1: Tensor  # (R, S)
+    edges: Tensor | None = None  # (R, S+1) when contiguous (proposal sampler)
+    prop_edges: list[Tensor] = field(default_factory=list)
+    prop_weights: list[Tensor] = field(default_factory=list)
+    n_samples: int = 0
+
+
+class NerfModel(nn.Module):
+    """Nerfacto-style model; ``params`` fixes its architecture, ``n_images`` its embeddings."""
+
+    def __init__(self, params: NerfParams, n_images: int, camera_opt: str = "SO3xR3") -> None:
+        super().__init__()
+        p = params
+        self.params = p
+        self.field = NerfactoField(
+            n_images, p.n_levels, p.log2_table_size, p.base_res, p.max_res, p.geo_feat_dim,
+            p.hidden_dim, 1, p.hidden_dim_color, 2, p.appearance_dim, p.average_init_density,
+        )
+        self.proposals = nn.ModuleList()
+        self.occupancy: OccupancyGrid | None = None
+        if p.sampler == "proposal":
+            for mr in p.prop_max_res[: len(p.n_prop_samples)]:
+                self.proposals.append(DensityField(p.prop_n_levels, p.prop_log2_table_size, p.base_res, mr, p.prop_width, 1))
+        else:
+            # alpha proxy: density over one field step inside the inner box
+            step = 2.0 * (p.camera_distance + 1.0) / p.occ_candidates
+            self.occupancy = OccupancyGrid(p.occ_res, 0.01, 0.95, step)
+        self.background = BackgroundModel() if p.background == "mlp" else None
+        self.camera_opt = CameraOptimizer(n_images, camera_opt)  # type: ignore[arg-type]
+
+    # -- parameter groups -------------------------------------------------------------
+    def param_groups(self) -> dict[str, list[nn.Parameter]]:
+        """Named groups: ``fields`` (field + background), ``proposal_networks``, ``camera_opt``."""
+        groups = {"fields": list(self.field.parameters()) + (list(self.background.parameters()) if self.background else [])}
+        if len(self.proposals):
+            groups["proposal_networks"] = list(self.proposals.parameters())
+        if self.camera_opt.mode != "off":
+            groups["camera_opt"] = [self.camera_opt.pose_adjustment]
+        return groups
+
+    def set_coarse_to_fine(self, progress_levels: float | None) -> None:
+        self.field.encoding.set_coarse_to_fine(progress_levels)
+
+    # -- sampling -------------------------------------------------------------------
+    def _initial_edges(self, R: int, n: int, device, jitter: bool, gen) -> Tensor:
+        p = self.params
+        near = torch.full((R,), p.near, device=device)
+        far = torch.full((R,), p.far, device=device)
+        return piecewise_edges(near, far, n, p.camera_distance + 1.0, jitter=jitter, generator=gen)
+
+    def _sample_proposal(self, o: Tensor, d: Tensor, progress: float, train: bool, gen, update_props: bool):
+        p = self.params
+        R = o.shape[0]
+        edges = self._initial_edges(R, p.n_prop_samples[0], o.device, train, gen)
+        prop_edges, prop_weights = [], []
+        n_next = list(p.n_prop_samples[1:]) + [p.n_field_samples]
+        for prop, n in zip(self.proposals, n_next, strict=True):
+            mid = 0.5 * (edges[:, 1:] + edges[:, :-1])
+            x = o[:, None, :] + d[:, None, :] * mid[..., None]
+            with torch.set_grad_enabled(update_props and torch.is_grad_enabled()):
+                dens = prop.density(x.reshape(-1, 3)).reshape(R, -1)
+                w, _ = render_weights(dens, edges[:, 1:] - edges[:, :-1])
+            prop_edges.append(edges)
+            prop_weights.append(w)
+            w_a = anneal_weights(w.detach(), progress, p.anneal_progress, p.anneal_slope) if train else w.detach()
+            edges = pdf_edges(edges, w_a, n, jitter=train, generator=gen)
+        return edges, prop_edges, prop_weights
+
+    # -- rendering ------------------------------------------------------------------
+    def render_rays(self, o: Tensor, d: Tensor, image_idx: Tensor | None, *, progress: float = 1.0,
+                    train: bool = False, generator: torch.Generator | None = None,
+                    update_props: bool = True) -> RenderOutput:
+        """Render rays with origins o (R, 3) and unit directions d (R, 3) in the normalised frame."""
+        p = self.params
+        R = o.shape[0]
+        prop_edges: list[Tensor] = []
+        prop_weights: list[Tensor] = []
+        edges = None
+        if self.occupancy is None:
+            edges, prop_edges, prop_weights = self._sample_proposal(o, d, progress, train, generator, update_props)
+            t0, t1 = edges[:, :-1], edges[:, 1:]
+            valid = None
+        else:
+            cand = self._initial_edges(R, p.occ_candidates, o.device, train, generator)
+            mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
+            x = o[:, None, :] + d[:, None, :] * mid[..., None]
+            occ = self.occupancy.query(x.reshape(-1, 3)).reshape(R, -1)
+            t0, t1, valid = compact_occupied(cand, occ, p.occ_max_samples)
+        S = t0.shape[1]
+        mid = 0.5 * (t0 + t1)
+        x = (o[:, None, :] + d[:, None, :] * mid[..., None]).reshape(-1, 3)
+        dirs = d[:, None, :].expand(R, S, 3).reshape(-1, 3)
+        idx = None if image_idx is None else image_idx[:, None].expand(R, S).reshape(-1)
+        if valid is None:
+            dens, rgb = self.field(x, dirs, idx)
+            dens, rgb = dens.reshape(R, S), rgb.reshape(R, S, 3)
+        else:
+            vf = valid.reshape(-1)
+            dens_v, rgb_v = self.field(x[vf], dirs[vf], None if idx is None else idx[vf])
+            dens = torch.zeros(R * S, dtype=dens_v.dtype, device=o.device)
+            rgb = torch.zeros(R * S, 3, dtype=rgb_v.dtype, device=o.device)
+            dens = dens.index_put((vf.nonzero().squeeze(-1),), dens_v)
+            rgb = rgb.index_put((vf.nonzero().squeeze(-1),), rgb_v)
+            dens, rgb = dens.reshape(R, S), rgb.reshape(R, S, 3)
+        weights, _ = render_weights(dens.float(), (t1 - t0))
+        bg = self._background(d, rgb, weights)
+        out_rgb, acc = composite(rgb.float(), weights, bg)
+        return RenderOutput(
+            rgb=out_rgb, accumulation=acc, depth=median_depth(weights, mid),
+            expected_depth=expected_depth(weights, mid), weights=weights, t0=t0, t1=t1, edges=edges,
+            prop_edges=prop_edges, prop_weights=prop_weights,
+            n_samples=int(valid.sum()) if valid is not None else R * S,
+        )
+
+    def _background(self, d: Tensor, rgb: Tensor, weights: Tensor) -> Tensor:
+        kind = self.params.background
+        if kind == "mlp":
+            assert self.background is not None
+            return self.background(d)
+        if kind == "white":
+            return torch.ones(3, device=d.device)
+        if kind == "black":
+            return torch.zeros(3, device=d.device)
+        return rgb[:, -1, :].float()  # last_sample
+
+    def losses(self, out: RenderOutput, target: Tensor, with_interlevel: bool) -> dict[str, Tensor]:
+        """Loss terms: ``rgb`` (MSE), ``interlevel`` (proposal), ``distortion``."""
+        p = self.params
+        terms = {"rgb": L.rgb_loss(out.rgb, target)}
+        if with_interlevel and out.prop_weights and out.edges is not None and p.interlevel_weight > 0:
+            terms["interlevel"] = p.interlevel_weight * L.interlevel_loss(out.edges, out.weights, out.prop_edges, out.prop_weights)
+        if p.distortion_weight > 0:
+            terms["distortion"] = p.distortion_weight * L.distortion_loss(out.t0, out.t1, out.weights)
+        return terms
+
+    @torch.no_grad()
+    def update_occupancy(self, generator: torch.Generator | None = None) -> float | None:
+        """Refresh the occupancy grid (occupancy sampler only); returns the occupied fraction."""
+        if self.occupancy is None:
+            return None
+        return self.occupancy.update(self.field.density, inverse_unit_cube, self.params.occ_update_fraction, generator)
+
+
+class RayGenerator(nn.Module):
+    """Rays of pixels of a fixed image set, through (optionally refined) normalised poses.
+
+    poses (N, 3, 4) OpenCV camera-to-normalised-world; dirmaps (M, H, W, 3) camera-frame
+    directions (z = 1), ``dirmap_index`` (N,) which map each image uses.
+    """
+
+    def __init__(self, poses: Tensor, dirmaps: Tensor, dirmap_index: Tensor) -> None:
+        super().__init__()
+        self.register_buffer("poses", poses.float())
+        self.register_buffer("dirmaps", dirmaps.float())
+        self.register_buffer("dirmap_index", dirmap_index.long())
+
+    def rays(self, img: Tensor, v: Tensor, u: Tensor, camera_opt: CameraOptimizer | None) -> tuple[Tensor, Tensor]:
+        """Origins and unit directions (R, 3) of pixels (v, u) (R,) of images img (R,)."""
+        T = self.poses[img]
+        if camera_opt is not None:
+            T = camera_opt.apply(T, img)
+        dc = self.dirmaps[self.dirmap_index[img], v, u]  # (R, 3)
+        dw = (T[:, :, :3] @ dc[:, :, None]).squeeze(-1)
+        return T[:, :, 3], dw / dw.norm(dim=-1, keepdim=True)

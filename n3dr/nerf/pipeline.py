@@ -1,0 +1,80 @@
+"""The reconstruct pipeline: load → train → refine held-out poses → metrics → exports.
+
+``reconstruct(dataset_dir, cfg, run_dir)`` is what ``n3dr reconstruct`` runs; every step is
+also callable on its own (:class:`~n3dr.nerf.trainer.Trainer`, :mod:`n3dr.nerf.export`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+
+from n3dr.nerf import export as E
+from n3dr.nerf.config import NerfConfig
+from n3dr.nerf.data import ImageSet, load_dataset_dir
+from n3dr.nerf.trainer import Trainer, resolve_params, to_tensors
+
+
+def evaluate_heldout(tr: Trainer, test: ImageSet, out_dir: Path, lpips_net: str | None = "alex") -> dict:
+    """Refine held-out poses (field frozen) when camera refinement is on, render, write PNGs, metrics."""
+    from n3dr.evaluate.metrics import image_metrics
+
+    p = tr.params
+    data = to_tensors(test, tr.norm, tr.device)
+    cam = None
+    t0 = time.perf_counter()
+    if tr.cfg.camera_opt != "off" and tr.cfg.refine_test_poses and p.test_pose_refine_iters > 0:
+        gen = torch.Generator().manual_seed(tr.cfg.seed + 7)
+        cam = E.refine_poses(tr.model, data.images, data.rays, tr.cfg.camera_opt, p.test_pose_refine_iters,
+                             p.camera_lr, p.rays_per_batch, gen)
+    refine_s = time.perf_counter() - t0
+    per_view = []
+    for i in range(data.n):
+        r = E.render_image(tr.model, data.rays, i, data.hw, camera_opt=cam)
+        gt = test.images[i].astype(np.float32) / 255.0
+        mask = None if test.masks is None else test.masks[i]
+        m = image_metrics(r["rgb"], gt, mask, lpips_net)
+        m["file"] = test.file_paths[i]
+        per_view.append(m)
+        E.save_render(out_dir, Path(test.file_paths[i]).stem, r, tr.norm.scale, all_outputs=False)
+    keys = [k for k in per_view[0] if k != "file"]
+    mean = {k: float(np.mean([v[k] for v in per_view])) for k in keys}
+    return {"mean": mean, "per_view": per_view, "n_views": data.n, "test_poses_refined": cam is not None,
+            "test_pose_refine_s": refine_s}
+
+
+def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Console | None = None,
+                lpips_net: str | None = "alex") -> dict:
+    """Train on ``dataset_dir`` into ``run_dir`` and write metrics.json, renders, video, cloud, mesh."""
+    console = console or Console(stderr=True)
+    params = resolve_params(cfg)
+    splits = load_dataset_dir(Path(dataset_dir), params.max_width_px)
+    console.print(f"dataset: {splits.source}; held-out: {len(splits.test) if splits.test else 0} views")
+    tr = Trainer(splits.train, cfg, run_dir, params=params, console=console, source=str(dataset_dir))
+    summary = tr.train()
+    tr.model.eval()
+    metrics: dict = {"train": summary, "preset": cfg.preset, "sampler": params.sampler, "device": str(tr.device),
+                     "camera_opt": cfg.camera_opt, "threads": torch.get_num_threads()}
+    if splits.test is not None:
+        metrics["test"] = evaluate_heldout(tr, splits.test, Path(run_dir) / "renders" / "test", lpips_net)
+        m = metrics["test"]["mean"]
+        console.print("held-out: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
+    run_dir = Path(run_dir)
+    cam0 = splits.train.intrinsics[0]
+    T_norm = tr.data.rays.poses.cpu().numpy()
+    T4 = np.tile(np.eye(4), (len(T_norm), 1, 1))
+    T4[:, :3, :4] = T_norm
+    if cfg.export_video:
+        E.write_orbit_video(tr.model, T4, cam0, run_dir / "orbit.mp4", cfg.video_frames, params.camera_distance)
+    if cfg.export_mesh:
+        n = tr.data.n
+        views = sorted({int(round(k)) for k in np.linspace(0, n - 1, min(cfg.point_cloud_views, n))})
+        cam_opt = tr.model.camera_opt if tr.model.camera_opt.mode != "off" else None
+        P, C, O = E.depth_point_cloud(tr.model, tr.data.rays, tr.data.hw, views, cam_opt)
+        metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(O), run_dir)
+    E.write_json(run_dir / "metrics.json", metrics)
+    return metrics

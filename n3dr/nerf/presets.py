@@ -1,0 +1,121 @@
+"""Presets: every hyper-parameter of the NeRF in one flat dataclass (import-light, no torch).
+
+* ``test``: seconds, for the test suite (tiny grid, few rays and samples).
+* ``cpu``: 2 CPU cores, ≤ 10 minutes for a ~250-image 324×244 capture.
+* ``gpu``: nerfacto-sized (16 levels, T = 2^19, 4096 rays, 256/96 + 48 samples, 30k steps).
+
+Schedules run on *progress* ``p = max(step / max_iters, elapsed / max_minutes)``, so a run
+stopped by its time budget still goes through its whole learning-rate and level schedule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Literal
+
+
+@dataclass(frozen=True)
+class NerfParams:
+    # hash grid of the main field
+    n_levels: int = 16
+    log2_table_size: int = 19
+    base_res: int = 16
+    max_res: int = 2048
+    hidden_dim: int = 64
+    hidden_dim_color: int = 64
+    appearance_dim: int = 32
+    geo_feat_dim: int = 15
+    # sampling
+    sampler: Literal["proposal", "occupancy"] = "proposal"
+    n_prop_samples: tuple[int, ...] = (256, 96)
+    n_field_samples: int = 48
+    prop_n_levels: int = 5
+    prop_log2_table_size: int = 17
+    prop_max_res: tuple[int, ...] = (128, 256)
+    prop_width: int = 16
+    prop_update_every_max: int = 5
+    prop_update_ramp_progress: float = 0.167
+    anneal_progress: float = 0.033
+    anneal_slope: float = 10.0
+    occ_res: int = 128
+    occ_candidates: int = 256
+    occ_max_samples: int = 64
+    occ_update_every: int = 16
+    occ_update_fraction: float = 0.25
+    occ_warmup_iters: int = 64
+    # scene
+    camera_distance: float = 2.0
+    near: float = 0.05
+    far: float = 1000.0
+    background: Literal["mlp", "last_sample", "white", "black"] = "mlp"
+    # optimisation
+    rays_per_batch: int = 4096
+    max_iters: int = 30000
+    max_minutes: float = 60.0
+    lr: float = 1e-2
+    lr_final: float = 1e-4
+    lr_decay_progress: float = 6.67
+    camera_lr: float = 1e-3
+    camera_lr_final: float = 1e-4
+    camera_lr_decay_progress: float = 0.167
+    camera_prior_trans: float = 1e-2
+    camera_prior_rot: float = 1e-3
+    interlevel_weight: float = 1.0
+    distortion_weight: float = 0.002
+    c2f_start_levels: float | None = None
+    c2f_end_progress: float = 0.3
+    average_init_density: float = 0.01
+    # evaluation and I/O
+    eval_chunk: int = 1 << 15
+    checkpoint_every_iters: int = 2000
+    test_pose_refine_iters: int = 200
+    max_width_px: int | None = 1600
+    amp: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> NerfParams:
+        d = dict(d)
+        for k in ("n_prop_samples", "prop_max_res"):
+            if k in d:
+                d[k] = tuple(d[k])
+        return NerfParams(**d)
+
+    def with_(self, **kw) -> NerfParams:
+        return replace(self, **kw)
+
+
+GPU = NerfParams()
+
+CPU = NerfParams(
+    n_levels=12, log2_table_size=17, base_res=16, max_res=1024,
+    hidden_dim=64, hidden_dim_color=64, appearance_dim=16,
+    sampler="occupancy", n_prop_samples=(64, 32), n_field_samples=24,
+    prop_n_levels=5, prop_log2_table_size=15, prop_max_res=(64, 128),
+    occ_res=128, occ_candidates=192, occ_max_samples=48, occ_update_every=16,
+    occ_update_fraction=0.125, occ_warmup_iters=48,
+    rays_per_batch=1024, max_iters=100000, max_minutes=9.0,
+    lr_decay_progress=1.0, camera_lr_decay_progress=0.5,
+    c2f_start_levels=4.0, c2f_end_progress=0.3,
+    eval_chunk=1 << 13, checkpoint_every_iters=500, test_pose_refine_iters=60,
+    max_width_px=324,
+)
+
+TEST = NerfParams(
+    n_levels=8, log2_table_size=14, base_res=8, max_res=128,
+    hidden_dim=32, hidden_dim_color=32, appearance_dim=4,
+    sampler="proposal", n_prop_samples=(32, 16), n_field_samples=16,
+    prop_n_levels=4, prop_log2_table_size=12, prop_max_res=(32, 64), prop_width=16,
+    prop_update_ramp_progress=0.5, anneal_progress=0.2,
+    occ_res=32, occ_candidates=96, occ_max_samples=32, occ_update_every=8,
+    occ_update_fraction=0.5, occ_warmup_iters=16,
+    rays_per_batch=512, max_iters=300, max_minutes=2.0,
+    lr_decay_progress=3.0, camera_lr_decay_progress=1.0,
+    eval_chunk=1 << 12, checkpoint_every_iters=100, test_pose_refine_iters=20,
+    max_width_px=256, distortion_weight=0.0,
+)
+
+PRESETS: dict[str, NerfParams] = {"gpu": GPU, "cpu": CPU, "test": TEST}

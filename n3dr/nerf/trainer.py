@@ -1,0 +1,360 @@
+"""Training loop: named parameter groups, schedules, checkpoints + resume, NaN guard, budget.
+
+Run folder layout::
+
+    RUN_DIR/run.json                 params, config, scene normalisation, dataset source
+    RUN_DIR/checkpoints/step_*.pt    model + optimisers + step + elapsed (last two kept)
+    RUN_DIR/transforms.json          refined training poses (OpenGL, world frame)
+
+Checkpoints hold tensors and plain Python values only and are read with
+``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from n3dr.errors import InputError, N3drError
+from n3dr.geometry import CameraIntrinsics, opencv_to_opengl
+from n3dr.nerf.config import NerfConfig
+from n3dr.nerf.data import ImageSet, SceneNormalization, camera_directions, fit_normalization
+from n3dr.nerf.model import NerfModel, RayGenerator
+from n3dr.nerf.presets import PRESETS, NerfParams
+from n3dr.session import atomic_write_bytes, atomic_write_json
+
+
+class TrainingDivergedError(N3drError):
+    """The loss became NaN/inf; the last good checkpoint is kept."""
+
+
+def resolve_params(cfg: NerfConfig) -> NerfParams:
+    """The preset's parameters with the config's explicit overrides applied."""
+    p = PRESETS[cfg.preset]
+    kw: dict = {}
+    if cfg.max_minutes is not None:
+        kw["max_minutes"] = cfg.max_minutes
+    if cfg.max_iters is not None:
+        kw["max_iters"] = cfg.max_iters
+    if cfg.sampler != "preset":
+        kw["sampler"] = cfg.sampler
+    if cfg.rays_per_batch is not None:
+        kw["rays_per_batch"] = cfg.rays_per_batch
+    if cfg.max_width_px is not None:
+        kw["max_width_px"] = cfg.max_width_px
+    if not cfg.coarse_to_fine:
+        kw["c2f_start_levels"] = None
+    return p.with_(**kw) if kw else p
+
+
+def pick_device(cfg: NerfConfig) -> torch.device:
+    if cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available()):
+        if not torch.cuda.is_available():
+            raise InputError("nerf.device=cuda but no CUDA device is visible")
+        return torch.device("cuda")
+    return torch.device("cpu")
+
+
+@dataclass
+class ImageTensors:
+    """An image set on the device: uint8 images (N, H, W, 3) and its ray generator."""
+
+    images: torch.Tensor
+    rays: RayGenerator
+    masks: torch.Tensor | None
+    intrinsics: list[CameraIntrinsics]
+    file_paths: list[str]
+
+    @property
+    def n(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def hw(self) -> tuple[int, int]:
+        return int(self.images.shape[1]), int(self.images.shape[2])
+
+
+def make_ray_generator(T_norm: np.ndarray, cams: list[CameraIntrinsics], device) -> RayGenerator:
+    """Ray generator for normalised OpenCV poses (N, 4, 4) with one direction map per distinct camera."""
+    keys: dict[tuple, int] = {}
+    maps: list[np.ndarray] = []
+    index = []
+    for c in cams:
+        k = (c.width, c.height, c.fx, c.fy, c.cx, c.cy, tuple(c.dist))
+        if k not in keys:
+            keys[k] = len(maps)
+            maps.append(camera_directions(c))
+        index.append(keys[k])
+    shapes = {m.shape for m in maps}
+    if len(shapes) != 1:
+        raise InputError("cameras rendered together must share one image size")
+    return RayGenerator(
+        torch.from_numpy(np.asarray(T_norm)[:, :3, :4]).float(),
+        torch.from_numpy(np.stack(maps)),
+        torch.tensor(index),
+    ).to(device)
+
+
+def to_tensors(s: ImageSet, norm: SceneNormalization, device) -> ImageTensors:
+    rays = make_ray_generator(norm.poses_to_norm(s.T_world_cam), s.intrinsics, device)
+    masks = None if s.masks is None else torch.from_numpy(s.masks).to(device)
+    return ImageTensors(torch.from_numpy(s.images).to(device), rays, masks, s.intrinsics, s.file_paths)
+
+
+def exp_decay(lr0: float, lr1: float, x: float) -> float:
+    """Log-linear decay from lr0 (x = 0) to lr1 (x ≥ 1)."""
+    x = min(max(x, 0.0), 1.0)
+    return math.exp(math.log(lr0) * (1.0 - x) + math.log(lr1) * x)
+
+
+def psnr_from_mse(mse: float) -> float:
+    return -10.0 * math.log10(max(mse, 1e-12))
+
+
+class Trainer:
+    """Trains a :class:`NerfModel` on an image set into ``run_dir``.
+
+    ``callbacks`` are called as ``cb(trainer, step)`` after every optimiser step.
+    """
+
+    def __init__(self, train: ImageSet, cfg: NerfConfig, run_dir: Path, *, params: NerfParams | None = None,
+                 console: Console | None = None, callbacks: list[Callable[[Trainer, int], None]] | None = None,
+                 source: str = "", normalization: SceneNormalization | None = None) -> None:
+        self.cfg = cfg
+        self.params = params or resolve_params(cfg)
+        self.run_dir = Path(run_dir)
+        self.console = console or Console(stderr=True)
+        self.callbacks = callbacks or []
+        self.device = pick_device(cfg)
+        if cfg.threads:
+            torch.set_num_threads(cfg.threads)
+        torch.manual_seed(cfg.seed)
+        self.gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
+        self.dev_gen = torch.Generator(device=self.device).manual_seed(cfg.seed + 1)
+        self.norm = normalization or fit_normalization(train.T_world_cam, self.params.camera_distance)
+        self.train_set = train
+        self.data = to_tensors(train, self.norm, self.device)
+        self.model = NerfModel(self.params, self.data.n, cfg.camera_opt).to(self.device)
+        p = self.params
+        self.optimizers: dict[str, torch.optim.Optimizer] = {}
+        for name, params_ in self.model.param_groups().items():
+            lr = p.camera_lr if name == "camera_opt" else p.lr
+            self.optimizers[name] = torch.optim.Adam(params_, lr=lr, eps=1e-15)
+        self.step = 0
+        self.elapsed_s = 0.0
+        self.source = source
+        self.last_checkpoint: Path | None = None
+        self.use_amp = self.device.type == "cuda" and p.amp
+
+    # -- schedules ------------------------------------------------------------------
+    def progress(self) -> float:
+        p = self.params
+        return max(self.step / p.max_iters, self.elapsed_s / (60.0 * p.max_minutes))
+
+    def _apply_schedules(self, prog: float) -> None:
+        p = self.params
+        for name, opt in self.optimizers.items():
+            if name == "camera_opt":
+                lr = exp_decay(p.camera_lr, p.camera_lr_final, prog / p.camera_lr_decay_progress)
+            else:
+                lr = exp_decay(p.lr, p.lr_final, prog / p.lr_decay_progress)
+            for g in opt.param_groups:
+                g["lr"] = lr
+        if p.c2f_start_levels is not None:
+            L = p.n_levels
+            lv = p.c2f_start_levels + (L - p.c2f_start_levels) * min(prog / p.c2f_end_progress, 1.0)
+            self.model.set_coarse_to_fine(lv if lv < L else None)
+
+    # -- checkpoints ----------------------------------------------------------------
+    @property
+    def ckpt_dir(self) -> Path:
+        return self.run_dir / "checkpoints"
+
+    def write_run_json(self) -> None:
+        meta = {
+            "params": self.params.to_dict(),
+            "config": self.cfg.model_dump(),
+            "normalization": self.norm.to_dict(),
+            "n_images": self.data.n,
+            "camera_opt": self.cfg.camera_opt,
+            "source": self.source,
+            "train_cameras": [c.to_dict() for c in self.data.intrinsics],
+            "train_files": self.data.file_paths,
+        }
+        atomic_write_json(self.run_dir / "run.json", meta)
+
+    def save_checkpoint(self) -> Path:
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
+        state = {
+            "model": self.model.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "step": self.step,
+            "elapsed_s": self.elapsed_s,
+            "rng": self.gen.get_state(),
+        }
+        path = self.ckpt_dir / f"step_{self.step:07d}.pt"
+        tmp = path.with_suffix(".tmp")
+        torch.save(state, tmp)
+        tmp.replace(path)
+        for old in sorted(self.ckpt_dir.glob("step_*.pt"))[:-2]:
+            old.unlink()
+        self.last_checkpoint = path
+        return path
+
+    def load_checkpoint(self, path: Path) -> None:
+        state = torch.load(path, map_location=self.device, weights_only=True)
+        self.model.load_state_dict(state["model"])
+        for k, o in self.optimizers.items():
+            if k in state["optimizers"]:
+                o.load_state_dict(state["optimizers"][k])
+        self.step = int(state["step"])
+        self.elapsed_s = float(state["elapsed_s"])
+        self.gen.set_state(state["rng"])
+        self.last_checkpoint = path
+
+    def maybe_resume(self) -> bool:
+        ck = latest_checkpoint(self.run_dir)
+        if ck is None or not self.cfg.resume:
+            return False
+        self.load_checkpoint(ck)
+        self.console.print(f"resumed from {ck.name} (step {self.step})")
+        return True
+
+    # -- training -------------------------------------------------------------------
+    def sample_batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        H, W = self.data.hw
+        img = torch.randint(0, self.data.n, (n,), generator=self.gen)
+        v = torch.randint(0, H, (n,), generator=self.gen)
+        u = torch.randint(0, W, (n,), generator=self.gen)
+        return img.to(self.device), v.to(self.device), u.to(self.device)
+
+    def train_step(self) -> dict[str, float]:
+        p = self.params
+        prog = self.progress()
+        self._apply_schedules(prog)
+        img, v, u = self.sample_batch(p.rays_per_batch)
+        target = self.data.images[img, v, u].float() / 255.0
+        cam_opt = self.model.camera_opt if self.model.camera_opt.mode != "off" else None
+        n_every = round(1 + (p.prop_update_every_max - 1) * min(prog / p.prop_update_ramp_progress, 1.0))
+        update_props = self.step % max(n_every, 1) == 0
+        with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.use_amp):
+            o, d = self.data.rays.rays(img, v, u, cam_opt)
+            out = self.model.render_rays(o, d, img, progress=prog, train=True, generator=self.dev_gen,
+                                         update_props=update_props)
+            terms = self.model.losses(out, target, with_interlevel=update_props)
+            if cam_opt is not None:
+                terms["camera_prior"] = cam_opt.prior_loss(p.camera_prior_trans, p.camera_prior_rot)
+            loss = sum(terms.values())
+        if not torch.isfinite(loss):
+            where = f"last good checkpoint: {self.last_checkpoint}" if self.last_checkpoint else "no checkpoint was written yet"
+            raise TrainingDivergedError(
+                f"training diverged: the loss became {float(loss)} at step {self.step}; {where}",
+                hint="lower the learning rate or rays_per_batch, or resume from the checkpoint",
+            )
+        for o_ in self.optimizers.values():
+            o_.zero_grad(set_to_none=True)
+        loss.backward()
+        for o_ in self.optimizers.values():
+            o_.step()
+        self.step += 1
+        if self.model.occupancy is not None and self.step >= p.occ_warmup_iters and self.step % p.occ_update_every == 0:
+            self.model.update_occupancy(self.dev_gen)
+        mse = float(terms["rgb"])
+        return {"loss": float(loss), "psnr": psnr_from_mse(mse), "samples": out.n_samples}
+
+    def train(self) -> dict:
+        """Train until the iteration or time budget is spent; returns a summary dict."""
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.write_run_json()
+        self.maybe_resume()
+        p = self.params
+        t_start = time.perf_counter() - self.elapsed_s
+        stats = {"loss": float("nan"), "psnr": float("nan"), "samples": 0}
+        psnr_ema = None
+        n_samples_total = 0
+        steps_here = 0
+        t_here = time.perf_counter()
+        with Progress(
+            TextColumn("[bold]nerf[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
+            TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
+            console=self.console, transient=False, disable=not self.console.is_terminal and self.cfg.preset == "test",
+        ) as bar:
+            task = bar.add_task("train", total=1000, info="")
+            while self.progress() < 1.0:
+                stats = self.train_step()
+                self.elapsed_s = time.perf_counter() - t_start
+                steps_here += 1
+                n_samples_total += stats["samples"]
+                psnr_ema = stats["psnr"] if psnr_ema is None else 0.9 * psnr_ema + 0.1 * stats["psnr"]
+                for cb in self.callbacks:
+                    cb(self, self.step)
+                if self.step % p.checkpoint_every_iters == 0:
+                    self.save_checkpoint()
+                if self.step % 10 == 0 or self.progress() >= 1.0:
+                    its = steps_here / max(time.perf_counter() - t_here, 1e-9)
+                    bar.update(task, completed=min(self.progress(), 1.0) * 1000,
+                               info=f"{its:.1f} it/s loss {stats['loss']:.4f} PSNR {psnr_ema:.2f}")
+        self.save_checkpoint()
+        self.write_refined_poses()
+        wall = max(time.perf_counter() - t_here, 1e-9)
+        return {
+            "steps": self.step, "elapsed_s": self.elapsed_s, "train_psnr_ema": psnr_ema,
+            "it_per_s": steps_here / wall, "samples_per_s": n_samples_total / wall,
+            "checkpoint": str(self.last_checkpoint),
+        }
+
+    # -- outputs --------------------------------------------------------------------
+    def refined_poses_world(self) -> np.ndarray:
+        """Refined training poses (N, 4, 4), OpenCV, world frame."""
+        with torch.no_grad():
+            idx = torch.arange(self.data.n, device=self.device)
+            T = self.model.camera_opt.apply(self.data.rays.poses, idx).cpu().double().numpy()
+        T4 = np.tile(np.eye(4), (T.shape[0], 1, 1))
+        T4[:, :3, :4] = T
+        return self.norm.poses_to_world(T4)
+
+    def write_refined_poses(self) -> Path:
+        T = opencv_to_opengl(self.refined_poses_world())
+        frames = []
+        for i, (c, f) in enumerate(zip(self.data.intrinsics, self.data.file_paths, strict=True)):
+            frames.append({
+                "file_path": f, "transform_matrix": T[i].tolist(), "w": c.width, "h": c.height,
+                "fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy,
+                "k1": c.dist[0], "k2": c.dist[1], "p1": c.dist[2], "p2": c.dist[3],
+            })
+        path = self.run_dir / "transforms.json"
+        atomic_write_bytes(path, json.dumps({"camera_model": "OPENCV", "frames": frames}, indent=1).encode())
+        return path
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    cks = sorted((Path(run_dir) / "checkpoints").glob("step_*.pt"))
+    return cks[-1] if cks else None
+
+
+def load_run(run_dir: Path, device: torch.device | None = None) -> tuple[NerfModel, dict, SceneNormalization]:
+    """Model (eval mode, latest checkpoint), run.json and scene normalisation of a run folder."""
+    run_dir = Path(run_dir)
+    meta_path = run_dir / "run.json"
+    if not meta_path.exists():
+        raise InputError(f"{run_dir} is not a NeRF run folder (no run.json)", hint="train one with `n3dr reconstruct`")
+    meta = json.loads(meta_path.read_text())
+    ck = latest_checkpoint(run_dir)
+    if ck is None:
+        raise InputError(f"{run_dir} has no checkpoint", hint="training has not saved one yet")
+    params = NerfParams.from_dict(meta["params"])
+    device = device or (torch.device("cuda") if torch.cuda.is_available() else torch.device("cpu"))
+    model = NerfModel(params, int(meta["n_images"]), meta["camera_opt"]).to(device)
+    state = torch.load(ck, map_location=device, weights_only=True)
+    model.load_state_dict(state["model"])
+    model.eval()
+    return model, meta, SceneNormalization.from_dict(meta["normalization"])

@@ -1,0 +1,496 @@
+"""The virtual lab: N simulated Crazyflies (CRTP over UDP) and AI-decks (CPX over TCP).
+
+One asyncio loop runs everything: a physics task steps every UAV's firmware at
+``sim.physics_rate_hz`` of *simulation* time (``real_time_factor`` x the wall clock), one UDP
+endpoint per UAV answers cflib (one CRTP packet per datagram, replies to the sender of the
+last datagram), one TCP server per UAV streams camera frames to one client at a time.
+Rendering runs on one worker thread per camera so the radio keeps answering.
+
+Use it in-process::
+
+    with VirtualLab(SimConfig(), n_uavs=2, crtp_ports=[0, 0], cpx_ports=[0, 0]) as lab:
+        print(lab.uris, lab.cpx_ports)        # port 0 → a free port chosen by the OS
+
+or ``async with VirtualLab(...)`` inside a running loop, or as a child process with
+``python -m n3dr sim --uavs 2`` (prints one ``ready`` line, runs until SIGINT/SIGTERM).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import json
+import math
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from n3dr.config import CameraConfig
+from n3dr.sim.config import SimConfig
+from n3dr.sim.crtp_firmware import SimFirmware
+from n3dr.sim.dynamics import Battery, BatteryParams, Obstacle, Vehicle, VehicleParams
+from n3dr.sim.estimator import Estimator, EstimatorParams
+from n3dr.sim.faults import FaultSchedule
+from n3dr.sim.scenes import ROOM_HALF_M, SimError, load_scene
+
+
+def default_start_positions(n_uavs: int) -> list[tuple[float, float, float]]:
+    """UAV 0 at (-1, 0), UAV 1 at (1, 0) (as configs/sim.toml); more on a 1.5 m circle."""
+    if n_uavs <= 2:
+        return [(-1.0, 0.0, 0.0), (1.0, 0.0, 0.0)][:n_uavs]
+    return [(1.5 * math.cos(math.pi + 2 * math.pi * i / n_uavs), 1.5 * math.sin(math.pi + 2 * math.pi * i / n_uavs), 0.0)
+            for i in range(n_uavs)]
+
+
+class _CrtpProtocol(asyncio.DatagramProtocol):
+    def __init__(self, lab: VirtualLab, i: int) -> None:
+        self.lab, self.i = lab, i
+        self.transport: asyncio.DatagramTransport | None = None
+        self.peer: tuple[str, int] | None = None
+        self.rx = self.tx = 0
+
+    def connection_made(self, transport) -> None:  # type: ignore[override]
+        self.transport = transport
+
+    def datagram_received(self, data: bytes, addr) -> None:  # type: ignore[override]
+        lab, i = self.lab, self.i
+        t = lab.sim_time_s()
+        if lab.faults.link_down(i, t) or lab.faults.drop_packet(i, lab.fault_rng[i]):
+            return
+        self.peer = addr
+        self.rx += 1
+        for out in lab.firmware[i].handle(data, t):
+            self.send(out)
+
+    def send(self, pkt: bytes) -> None:
+        lab, i = self.lab, self.i
+        if self.transport is None or self.peer is None:
+            return
+        t = lab.sim_time_s()
+        if lab.faults.link_down(i, t) or lab.faults.drop_packet(i, lab.fault_rng[i]):
+            return
+        self.tx += 1
+        self.transport.sendto(pkt, self.peer)
+
+
+@dataclass
+class CameraStats:
+    frames_sent: int = 0
+    frames_corrupted: int = 0
+    frames_truncated: int = 0
+    clients: int = 0
+    rejected_clients: int = 0
+
+
+class _Camera:
+    """One AI-deck: TCP server, frame scheduler, renderer thread."""
+
+    def __init__(self, lab: VirtualLab, i: int) -> None:
+        self.lab, self.i = lab, i
+        self.server: asyncio.base_events.Server | None = None
+        self.writer: asyncio.StreamWriter | None = None
+        self.stats = CameraStats()
+        self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"n3dr-sim-cam{i}")
+        self._local = threading.local()
+        self.rng = np.random.default_rng([lab.sim.seed, 11, i])
+        self.frame_index = 0
+        self.disconnected_by_fault = False
+        self.task: asyncio.Task | None = None
+
+    async def on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        if self.writer is not None or (self.disconnected_by_fault and self.lab.faults.cfg.camera_disconnect_at_s is not None
+                                       and self.lab.faults.applies_to(self.i)):
+            self.stats.rejected_clients += 1
+            writer.close()
+            return
+        self.writer = writer
+        self.stats.clients += 1
+        self.lab.event("camera_client", uav=self.i)
+        try:
+            while not reader.at_eof():  # the host may send CPX packets; we read and ignore them
+                if not await reader.read(4096):
+                    break
+        except (ConnectionError, OSError):
+            pass
+        finally:
+            if self.writer is writer:
+                self.writer = None
+            writer.close()
+
+    def _render(self, T_world_cam: np.ndarray, vel: np.ndarray, yaw_rate: float) -> np.ndarray:
+        from n3dr.sim.camera import Renderer, apply_sensor, image_motion_px
+
+        r = getattr(self._local, "renderer", None)
+        if r is None:
+            r = Renderer(self.lab.scene, self.lab.intrinsics, nthreads=1)
+            self._local.renderer = r
+        res = r.render(T_world_cam)
+        blur = None
+        if self.lab.sim.motion_blur:
+            finite = res.depth_m[np.isfinite(res.depth_m)]
+            depth = float(np.median(finite)) if finite.size else 3.0
+            blur = image_motion_px(self.lab.intrinsics, T_world_cam, vel, yaw_rate, depth, self.lab.sim.camera_exposure_s)
+        return apply_sensor(res.rgb, mode=self.lab.camera.mode, rng=self.rng, noise_std=self.lab.sim.sensor_noise_std,
+                            exposure_gain=self.lab.sim.camera_exposure_gain, blur_shift_px=blur)
+
+    async def run(self) -> None:
+        from n3dr.sim.aideck import corrupt_bytes, encode_image, frame_packets
+
+        lab, i = self.lab, self.i
+        loop = asyncio.get_running_loop()
+        period_s = 1.0 / lab.sim.camera_rate_hz
+        next_t = lab.sim_time_s()
+        while True:
+            await lab.sleep_until_sim(next_t)
+            next_t += period_s
+            t = lab.sim_time_s()
+            if lab.faults.camera_disconnect_due(i, t) and not self.disconnected_by_fault:
+                self.disconnected_by_fault = True
+                lab.event("camera_disconnect", uav=i)
+                if self.writer is not None:
+                    self.writer.close()
+                    self.writer = None
+            w = self.writer
+            if w is None or lab.faults.camera_stalled(i, t):
+                continue
+            fw = lab.firmware[i]
+            T_world_cam = lab.true_T_world_cam(i)
+            pos = fw.veh.pos_m.copy()
+            vel, yaw_rate = fw.veh.vel_mps.copy(), fw.veh.yaw_rate_rps
+            t_capture_wall = time.time()
+            img = await loop.run_in_executor(self.pool, self._render, T_world_cam, vel, yaw_rate)
+            data, code = encode_image(img, mode=lab.camera.mode, fmt=lab.sim.camera_format, jpeg_quality=lab.sim.jpeg_quality)
+            truncate = None
+            fault = None
+            if lab.faults.truncate_frame(i, self.rng):
+                truncate = int(self.rng.integers(1, max(2, len(data) // 2)))
+                fault = "truncated"
+                self.stats.frames_truncated += 1
+            elif lab.faults.corrupt_frame(i, self.rng):
+                data = corrupt_bytes(data, self.rng)
+                fault = "corrupted"
+                self.stats.frames_corrupted += 1
+            pkts = frame_packets(data, img.shape[1], img.shape[0], code, truncate_to=truncate)
+            if self.writer is not w:
+                continue
+            try:
+                w.write(b"".join(pkts))
+                await asyncio.wait_for(w.drain(), timeout=2.0)
+            except (ConnectionError, OSError, asyncio.TimeoutError):
+                if self.writer is w:
+                    self.writer = None
+                w.close()
+                continue
+            t_send = time.time()
+            self.stats.frames_sent += 1
+            lab.record_truth_frame(i, self.frame_index, t_send, t_capture_wall, t, pos, T_world_cam, fault, img)
+            self.frame_index += 1
+
+
+class VirtualLab:
+    """N simulated UAVs on loopback. Ports: ``None`` → ``sim.crtp_base_port + i`` /
+    ``sim.cpx_base_port + i``; an entry 0 → a free port chosen by the OS."""
+
+    def __init__(self, sim: SimConfig | None = None, *, n_uavs: int = 2, positioning: str = "loco",
+                 camera: CameraConfig | None = None, crtp_ports: list[int] | None = None,
+                 cpx_ports: list[int] | None = None, truth_dir: str | Path | None = None,
+                 start_positions_m: list[tuple[float, float, float]] | None = None, cameras: bool = True) -> None:
+        if n_uavs < 1 or n_uavs > 10:
+            raise SimError(f"the virtual lab runs 1 to 10 UAVs, not {n_uavs}")
+        if positioning not in ("loco", "optitrack", "sim"):
+            raise SimError(f"positioning must be loco, optitrack or sim, not {positioning!r}")
+        self.sim = sim or SimConfig()
+        self.n = n_uavs
+        self.positioning = positioning
+        self.camera = camera or CameraConfig()
+        self.with_cameras = cameras
+        self.req_crtp_ports = list(crtp_ports) if crtp_ports is not None else [self.sim.crtp_base_port + i for i in range(n_uavs)]
+        self.req_cpx_ports = list(cpx_ports) if cpx_ports is not None else [self.sim.cpx_base_port + i for i in range(n_uavs)]
+        if len(self.req_crtp_ports) != n_uavs or len(self.req_cpx_ports) != n_uavs:
+            raise SimError(f"give one CRTP and one CPX port per UAV ({n_uavs})")
+        td = truth_dir if truth_dir is not None else self.sim.truth_dir
+        self.truth_dir = Path(td) if td is not None else None
+        starts = start_positions_m or default_start_positions(n_uavs)
+        if len(starts) != n_uavs:
+            raise SimError(f"give one start position per UAV ({n_uavs})")
+        self.scene = load_scene(self.sim.scene, self.sim.seed)
+        self.intrinsics = self.camera.intrinsics()
+        self.faults = FaultSchedule(self.sim.faults)
+        self.fault_rng = [np.random.default_rng([self.sim.seed, 5, i]) for i in range(n_uavs)]
+        self.events: list[dict[str, Any]] = []
+        self._events_lock = threading.Lock()
+        bb = self.scene.object_bbox_m
+        obstacles = [Obstacle(bb[0], bb[1], "object")]
+        for p in self.scene.parts:
+            if p.name == "pedestal":
+                obstacles.append(Obstacle(p.vertices.min(0), p.vertices.max(0), "pedestal"))
+        self.firmware: list[SimFirmware] = []
+        for i in range(n_uavs):
+            rng = np.random.default_rng([self.sim.seed, 3, i])
+            veh = Vehicle(VehicleParams(hover_drift_std_m=self.sim.hover_drift_std_m, gust_std_mps=self.sim.gust_std_mps),
+                          rng, np.array(starts[i], float), obstacles=obstacles, room_half_m=ROOM_HALF_M)
+            veh.yaw_rad = 0.0
+            est = Estimator(EstimatorParams(positioning=positioning), np.random.default_rng([self.sim.seed, 7, i]))
+            bat = Battery(BatteryParams(full_v=self.sim.battery_full_v))
+            self.firmware.append(SimFirmware(veh, est, bat, positioning=positioning, require_arming=self.sim.require_arming,
+                                             on_event=lambda e, f, i=i: self.event(e, uav=i, **f)))
+        from n3dr.geometry import body_to_camera_mount
+
+        self.T_body_cam = body_to_camera_mount(self.sim.camera_pitch_down_rad)
+        self._protocols: list[_CrtpProtocol] = []
+        self._cameras: list[_Camera] = []
+        self._tasks: list[asyncio.Task] = []
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._wall0 = 0.0
+        self._sim_t = 0.0
+        self._truth_writer = None
+        self.crtp_ports: list[int] = []
+        self.cpx_ports: list[int] = []
+        self.started = False
+
+    # ------------------------------------------------------------------ clock
+    def sim_time_s(self) -> float:
+        """Simulation seconds since start (wall time x real_time_factor)."""
+        if not self.started:
+            return 0.0
+        return (time.monotonic() - self._wall0) * self.sim.real_time_factor
+
+    async def sleep_until_sim(self, t_s: float) -> None:
+        dt = (t_s - self.sim_time_s()) / self.sim.real_time_factor
+        await asyncio.sleep(max(0.0, dt))
+
+    # ------------------------------------------------------------------ truth / events
+    def event(self, name: str, **fields: Any) -> None:
+        rec = {"t": time.time(), "event": name, **fields}
+        with self._events_lock:
+            self.events.append(rec)
+            if len(self.events) > 10000:
+                del self.events[:1000]
+        if self.truth_dir is not None and self._truth_writer is not None:
+            self._events_writer.append(rec)
+
+    def events_named(self, name: str) -> list[dict[str, Any]]:
+        with self._events_lock:
+            return [e for e in self.events if e["event"] == name]
+
+    def true_T_world_cam(self, i: int) -> np.ndarray:
+        """(4, 4) true OpenCV camera-to-world pose of UAV ``i`` now (body attitude x mount)."""
+        from n3dr.geometry import make_T, rpy_to_R
+
+        v = self.firmware[i].veh
+        return make_T(rpy_to_R(v.roll_rad, v.pitch_rad, v.yaw_rad), v.pos_m) @ self.T_body_cam
+
+    def record_truth_frame(self, i: int, index: int, t_send: float, t_capture: float, t_sim: float, pos: np.ndarray,
+                           T_world_cam: np.ndarray, fault: str | None, img: np.ndarray) -> None:
+        if self._truth_writer is None:
+            return
+        rec = {"uav": i, "index": index, "t": t_send, "t_capture": t_capture, "t_sim_s": round(t_sim, 4),
+               "position_m": [float(x) for x in pos], "T_world_cam": np.asarray(T_world_cam).tolist()}
+        if fault:
+            rec["fault"] = fault
+        if self.sim.write_truth_images and self.truth_dir is not None:
+            from n3dr.session import atomic_write_image
+
+            rel = f"images/uav{i}/{index:05d}.png"
+            atomic_write_image(self.truth_dir / rel, img if img.ndim == 2 else img[..., ::-1])
+            rec["file"] = rel
+        self._truth_writer.append(rec)
+
+    # ------------------------------------------------------------------ async lifecycle
+    async def astart(self) -> None:
+        """Bind every socket and start the tasks in the running loop; returns once all listen."""
+        from n3dr.session import JsonlWriter
+
+        loop = asyncio.get_running_loop()
+        self._loop = loop
+        if self.truth_dir is not None:
+            from n3dr.sim.dataset import write_object_truth
+
+            self.truth_dir.mkdir(parents=True, exist_ok=True)
+            await loop.run_in_executor(None, lambda: write_object_truth(self.truth_dir, self.sim.scene, seed=self.sim.seed))
+            self._truth_writer = JsonlWriter(self.truth_dir / "frames.jsonl", fsync=False)
+            self._events_writer = JsonlWriter(self.truth_dir / "events.jsonl", fsync=False)
+        host = self.sim.host
+        try:
+            for i in range(self.n):
+                tr, proto = await loop.create_datagram_endpoint(lambda i=i: _CrtpProtocol(self, i),
+                                                                local_addr=(host, self.req_crtp_ports[i]))
+                self._protocols.append(proto)
+                self.crtp_ports.append(tr.get_extra_info("sockname")[1])
+                if self.with_cameras:
+                    cam = _Camera(self, i)
+                    cam.server = await asyncio.start_server(cam.on_client, host, self.req_cpx_ports[i], backlog=1)
+                    self.cpx_ports.append(cam.server.sockets[0].getsockname()[1])
+                    self._cameras.append(cam)
+        except OSError as e:
+            await self.astop()
+            raise SimError(f"virtual lab cannot bind {host}: {e.strerror or e}",
+                           hint="choose other ports (--crtp-base-port/--cpx-base-port) or stop the other lab") from None
+        self._wall0 = time.monotonic()
+        self.started = True
+        self._tasks.append(asyncio.create_task(self._physics()))
+        for cam in self._cameras:
+            cam.task = asyncio.create_task(cam.run())
+            self._tasks.append(cam.task)
+        self.event("lab_ready", uris=self.uris, cpx_ports=self.cpx_ports)
+
+    async def astop(self) -> None:
+        for t in self._tasks:
+            t.cancel()
+        for t in self._tasks:
+            try:
+                await t
+            except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
+                pass
+        self._tasks.clear()
+        for p in self._protocols:
+            if p.transport is not None:
+                p.transport.close()
+        for cam in self._cameras:
+            if cam.writer is not None:
+                cam.writer.close()
+            if cam.server is not None:
+                cam.server.close()
+            cam.pool.shutdown(wait=False, cancel_futures=True)
+        for w in (self._truth_writer, getattr(self, "_events_writer", None)):
+            if w is not None:
+                w.close()
+        self._truth_writer = None
+        self.started = False
+
+    async def __aenter__(self) -> VirtualLab:
+        await self.astart()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.astop()
+
+    async def _physics(self) -> None:
+        dt = 1.0 / self.sim.physics_rate_hz
+        t = 0.0
+        while True:
+            now = self.sim_time_s()
+            steps = 0
+            while t + dt <= now and steps < 50:
+                t += dt
+                steps += 1
+                self._sim_t = t
+                for i, fw in enumerate(self.firmware):
+                    fw.mocap_ok = not self.faults.mocap_down(i, t)
+                    fw.uwb_ok = not self.faults.uwb_down(i, t)
+                    fw.est.extra_outlier_rate_hz = self.faults.uwb_outlier_rate_hz(i)
+                    fw.bat.extra_sag_v = self.faults.battery_sag_v(i)
+                    try:
+                        pkts = fw.tick(t, dt)
+                    except Exception as e:  # noqa: BLE001 - a firmware bug must not stop the other UAVs
+                        self.event("firmware_error", uav=i, error=repr(e))
+                        if len(self.events_named("firmware_error")) > 100:
+                            raise
+                        continue
+                    for pkt in pkts:
+                        self._protocols[i].send(pkt)
+            if steps == 50:  # far behind (CPU starved): drop the backlog rather than spiral
+                t = now
+            await self.sleep_until_sim(t + dt)
+
+    # ------------------------------------------------------------------ thread lifecycle
+    def start(self, timeout_s: float = 30.0) -> VirtualLab:
+        """Run the lab on a background thread with its own loop; returns when it listens."""
+        if self._thread is not None:
+            raise SimError("virtual lab already started")
+        ready = concurrent.futures.Future()
+
+        def main() -> None:
+            loop = asyncio.new_event_loop()
+            self._loop = loop
+            asyncio.set_event_loop(loop)
+
+            async def boot() -> None:
+                try:
+                    await self.astart()
+                    ready.set_result(True)
+                except BaseException as e:  # noqa: BLE001 - handed to the caller
+                    ready.set_exception(e)
+
+            loop.run_until_complete(boot())
+            if ready.exception() is None:
+                loop.run_forever()
+                loop.run_until_complete(self.astop())
+            loop.close()
+
+        self._thread = threading.Thread(target=main, name="n3dr-virtual-lab", daemon=True)
+        self._thread.start()
+        try:
+            ready.result(timeout=timeout_s)
+        except BaseException:
+            self._thread.join(timeout=5)
+            self._thread = None
+            raise
+        return self
+
+    def stop(self) -> None:
+        """Stop a lab started with :meth:`start` (sockets closed, truth flushed)."""
+        if self._thread is None or self._loop is None:
+            return
+        self._loop.call_soon_threadsafe(self._loop.stop)
+        self._thread.join(timeout=10)
+        self._thread = None
+
+    def __enter__(self) -> VirtualLab:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ test / tooling hooks
+    def call(self, fn, *args, timeout_s: float = 5.0):
+        """Run ``fn(*args)`` on the lab's loop thread (so it does not race the physics) and return its result."""
+        if self._loop is None or self._thread is None:
+            return fn(*args)
+
+        async def run():
+            return fn(*args)
+
+        return asyncio.run_coroutine_threadsafe(run(), self._loop).result(timeout_s)
+
+    def teleport(self, i: int, position_m, yaw_rad: float = 0.0, *, hover: bool = True) -> None:
+        """Put UAV ``i`` at ``position_m`` (hovering there when ``hover``) — a debugging/test aid,
+        not something a drone can do; the estimator follows at once."""
+        def do() -> None:
+            v = self.firmware[i].veh
+            v.pos_m = np.array(position_m, float)
+            v.vel_mps = np.zeros(3)
+            v.yaw_rad = float(yaw_rad)
+            v.segment = None
+            v.crashed = v.tumbled = False
+            v.motors_on = v.flying = bool(hover)
+            v.ref = (np.array([*v.pos_m, v.yaw_rad]), np.zeros(4), np.zeros(4)) if hover else None
+            self.firmware[i].est_pos = v.pos_m.copy()
+
+        self.call(do)
+
+    # ------------------------------------------------------------------ info
+    @property
+    def uris(self) -> list[str]:
+        return [f"udp://{self.sim.host}:{p}" for p in self.crtp_ports]
+
+    def ready_info(self) -> dict[str, Any]:
+        return {"status": "ready", "uavs": self.n, "uris": self.uris, "cpx_host": self.sim.host,
+                "cpx_ports": self.cpx_ports, "scene": self.sim.scene, "positioning": self.positioning,
+                "truth_dir": str(self.truth_dir) if self.truth_dir else None,
+                "real_time_factor": self.sim.real_time_factor}
+
+    def ready_line(self) -> str:
+        """The single line ``n3dr sim`` prints once everything listens (``ready`` + JSON)."""
+        return "ready " + json.dumps(self.ready_info(), separators=(",", ":"))
+
+    def link_stats(self) -> list[dict[str, int]]:
+        return [{"rx": p.rx, "tx": p.tx} for p in self._protocols]
+
+    def camera_stats(self) -> list[CameraStats]:
+        return [c.stats for c in self._cameras]
