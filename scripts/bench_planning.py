@@ -34,13 +34,14 @@ import sys
 import time
 
 import numpy as np
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from n3dr.config import load_config
 from n3dr.planning import synthetic as syn
 from n3dr.planning.assignment import UavState
 from n3dr.planning.coverage import CoverageInput, region_of_azimuth
 from n3dr.planning.policies import decide, opposing_starts, settings_from_config
-from n3dr.planning.waypoints import sample_trajectory
+from n3dr.planning.waypoints import Trajectory, sample_trajectory
 
 
 def _capture_along(traj, settings, centroid, t_from: float, duration_s: float, interval_s: float, phase_s: float):
@@ -65,7 +66,7 @@ def calibrated_tau(regions: int, seed: int, fraction: float) -> int:
     return max(1, int(fraction * min(r.points for r in d.regions)))
 
 
-def run_episode(policy: str, regions: int, seed: int, budget: int, capture_interval_s: float, wait_s: float, tau: int, *, until_budget: bool = False) -> dict:
+def run_episode(policy: str, regions: int, seed: int, budget: int, capture_interval_s: float, wait_s: float, tau: int, *, until_budget: bool = False, poor_views: int = 9) -> dict:
     """One closed loop. ``until_budget``: never terminate (τ unreachable), to trace coverage vs images."""
     over = {"mission.regions": regions, "planning.policy": policy, "mission.tau_coverage": 10**9 if until_budget else tau}
     if until_budget:
@@ -74,7 +75,7 @@ def run_episode(policy: str, regions: int, seed: int, budget: int, capture_inter
     surf, nrm = syn.object_surface(6000, seed=seed)
     rng = np.random.default_rng(100 + seed)
     start_az = rng.uniform(0, 2 * np.pi)
-    need = syn.texture_min_views(surf, (0, 0, 0), rng.uniform(0, 2 * np.pi))
+    need = syn.texture_min_views(surf, (0, 0, 0), rng.uniform(0, 2 * np.pi), worst=poor_views)
     observe = {**OBSERVE, "min_views": need}
     states = opposing_starts(s.geom, 2, first_azimuth_rad=start_az)
     centroid = np.array([0.0, 0.0, 0.2])
@@ -102,8 +103,6 @@ def run_episode(policy: str, regions: int, seed: int, budget: int, capture_inter
             break
         new_states = []
         for plan, st in zip(d.plans, states, strict=True):
-            from n3dr.planning.waypoints import Trajectory
-
             hold_az = float(s.geom.region_center_azimuth(plan.region))
             amp = 0.0
             if plan.slow_orbit:
@@ -148,20 +147,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--regions", default="4,8", help="region counts to run")
     ap.add_argument("--capture-interval-s", type=float, default=1.0, help="one image per this much flight time per UAV")
     ap.add_argument("--wait-s", type=float, default=4.0, help="slow-orbit time per decision (SfM merge)")
+    ap.add_argument("--poor-views", type=int, default=9, help="views a point on the texture-poor side needs (3 on the textured side)")
     ap.add_argument("--tau-fraction", type=float, default=0.85, help="algorithm1's τ as a fraction of the S_k of a complete scan")
     args = ap.parse_args(argv)
     regions = [int(r) for r in args.regions.split(",")]
     t0 = time.time()
-    out: dict = {"synthetic": True, "budget": args.budget, "regions": regions, "seeds": args.seeds, "policies": {}}
+    out: dict = {"synthetic": True, "poor_views": args.poor_views, "budget": args.budget, "regions": regions, "seeds": args.seeds, "policies": {}}
     print(f"SYNTHETIC closed-loop planning benchmark: budget {args.budget} images, R in {regions}, {args.seeds} seeds each")
     checkpoints = [40, 60, 80, 100]
     taus = {(r, seed): calibrated_tau(r, seed, args.tau_fraction) for r in regions for seed in range(args.seeds)}
     out["tau"] = {f"R{r}_seed{seed}": t for (r, seed), t in taus.items()}
     print(f"  algorithm1 τ = {args.tau_fraction:.2f} x S_k of a complete scan: {sorted(set(taus.values()))}")
-    for policy in ("static", "algorithm1", "gain"):
-        runs = [(r, seed) for r in regions for seed in range(args.seeds)]
-        stop = [run_episode(policy, r, seed, args.budget, args.capture_interval_s, args.wait_s, taus[(r, seed)]) for r, seed in runs]
-        full = [run_episode(policy, r, seed, args.budget, args.capture_interval_s, args.wait_s, taus[(r, seed)], until_budget=True) for r, seed in runs]
+    runs = [(r, seed) for r in regions for seed in range(args.seeds)]
+    episodes: dict[str, tuple[list, list]] = {}
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), transient=True) as bar:
+        task = bar.add_task("episodes", total=3 * 2 * len(runs))
+        for policy in ("static", "algorithm1", "gain"):
+            stop, full = [], []
+            for r, seed in runs:
+                stop.append(run_episode(policy, r, seed, args.budget, args.capture_interval_s, args.wait_s, taus[(r, seed)], poor_views=args.poor_views))
+                bar.advance(task)
+                full.append(run_episode(policy, r, seed, args.budget, args.capture_interval_s, args.wait_s, taus[(r, seed)], until_budget=True, poor_views=args.poor_views))
+                bar.advance(task)
+            episodes[policy] = (stop, full)
+    for policy, (stop, full) in episodes.items():
         reach = [images_to(e["curve"], 0.95) for e in full]
         row = {
             "stop_completeness": float(np.mean([e["completeness"] for e in stop])),

@@ -339,6 +339,7 @@ class LiveModel:
         self.order: list[str] = []
         self.pending: dict[int, int] = {}
         self.given_up: set[int] = set()
+        self.ready: set[int] = set()
         self._cache: Any | None = None
         self._cache_dirty = True
         self._global_num_reg = 0
@@ -375,6 +376,7 @@ class LiveModel:
         for name, iid in self.id_of.items():
             if iid not in registered and self.db.exists_keypoints(iid):
                 self.pending[iid] = 0
+                self.ready.add(iid)
 
     def _camera_id(self, spec: CameraSpec) -> int:
         key = spec.key()
@@ -432,8 +434,16 @@ class LiveModel:
         self._cache_dirty = True
         return iid
 
-    def add_matches(self, path: str) -> int:
-        """Write the verified pairs of a match job's file into the database; returns pairs written."""
+    def add_matches(self, path: str | None, key: str | None = None) -> int:
+        """Write the verified pairs of a match job's file into the database; returns pairs written.
+
+        ``key`` (the new image of the match job) becomes ready for registration; images
+        are only tried once their matches are in.
+        """
+        if key is not None and key in self.id_of:
+            self.ready.add(self.id_of[key])
+        if path is None:
+            return 0
         with open(path, "rb") as f:
             pairs = pickle.load(f)
         n = 0
@@ -469,7 +479,7 @@ class LiveModel:
         firsts: dict[int, int] = {}
         for name in self.order:
             u = self.uav_of.get(name, 0)
-            if u not in firsts and self.id_of[name] in self.pending:
+            if u not in firsts and self.id_of[name] in self.pending and self.id_of[name] in self.ready:
                 firsts[u] = self.id_of[name]
         if len(firsts) >= 2:
             a, b = sorted(firsts)[:2]
@@ -515,8 +525,9 @@ class LiveModel:
     def register(self) -> RegisterReport:
         """Register every pending image that can be: PnP, triangulation, local BA."""
         t0 = time.perf_counter()
-        attempted = tuple(self._name(i) for i in self.pending)
-        if not self.pending:
+        todo = {i for i in self.pending if i in self.ready}
+        attempted = tuple(self._name(i) for i in todo)
+        if not todo:
             return RegisterReport((), (), (), False, self._num_reg(), 0.0)
         opts = self._opts()
         mopts = opts.get_mapper()
@@ -535,7 +546,9 @@ class LiveModel:
         local_ba = opts.get_local_bundle_adjustment()
         failed: set[int] = set()
         while True:
-            candidates = [i for i in mapper.find_next_images(mopts, False) if i in self.pending and i not in failed]
+            candidates = [
+                i for i in mapper.find_next_images(mopts, False) if i in self.pending and i in self.ready and i not in failed
+            ]
             if not candidates:
                 break
             progress = False
@@ -558,7 +571,7 @@ class LiveModel:
             if not progress:
                 break
         mapper.end_reconstruction(False)
-        unreg = {i for i in self.pending}
+        unreg = {i for i in todo if i in self.pending}
         given_up = self._count_failures(unreg)
         return RegisterReport(
             attempted, tuple(self._name(i) for i in registered), given_up, bootstrapped, self._num_reg(), time.perf_counter() - t0
@@ -687,6 +700,23 @@ class LiveModel:
             iteration, str(out), len(self.id_of), self._num_reg(), n_pts, mre, frame, err, resolved,
             reason or "", time.perf_counter() - t0, reg_names,
         )
+
+    def finalize(self, out_dir: str) -> MergeReport:
+        """End of capture: retry every unregistered image, global refinement, write ``out_dir``."""
+        for i in self.given_up:
+            self.pending[i] = 0
+        self.given_up.clear()
+        self.ready.update(self.pending)
+        self.register()
+        self.refine_global()
+        if self.pending:
+            self.register()
+        return self.merge(-1, out_dir)
+
+    def unregistered(self) -> list[str]:
+        """Names of ingested images that are not in the model."""
+        reg = set(self.rec.reg_image_ids()) if self.rec is not None else set()
+        return [n for n, i in self.id_of.items() if i not in reg]
 
     def needs_global_refinement(self) -> bool:
         n = self._num_reg()

@@ -65,6 +65,9 @@ class HashEncoding(nn.Module):
         self.resolutions = level_resolutions(n_levels, base_res, max_res)
         T = self.table_size
         dense = [(r + 1) ** 3 <= T for r in self.resolutions]
+        self.n_dense = sum(dense)
+        if any(dense[self.n_dense:]):
+            raise ValueError("level resolutions must increase")
         self.register_buffer("res", torch.tensor(self.resolutions, dtype=torch.int32), persistent=False)
         self.register_buffer("dense", torch.tensor(dense, dtype=torch.bool), persistent=False)
         self.register_buffer("offsets", torch.arange(n_levels, dtype=torch.int32) * T, persistent=False)
@@ -85,32 +88,44 @@ class HashEncoding(nn.Module):
             self.level_weights.copy_(coarse_to_fine_weights(self.n_levels, progress_levels))
 
     def corner_indices_and_weights(self, x: Tensor) -> tuple[Tensor, Tensor]:
-        """Table rows (N, L, 8) int32 and trilinear weights (N, L, 8) of points x (N, 3) in [0, 1]."""
+        """Table rows (N, L, 8) int32 and trilinear weights (N, L, 8) of points x (N, 3) in [0, 1].
+
+        Corner c = (bit0, bit1, bit2) of its index selects the upper vertex along x, y, z.
+        Dense levels (a prefix: the coarse ones) use ``x + y (r+1) + z (r+1)^2``, the others the hash.
+        """
+        N = x.shape[0]
         pos = x[:, None, :] * self.res[None, :, None].to(x.dtype)  # (N, L, 3)
-        pos_floor = torch.floor(pos)
-        frac = pos - pos_floor  # (N, L, 3)
-        base = pos_floor.to(torch.int32)
-        # clamp so that x == 1 uses the last cell
-        base = torch.minimum(base, (self.res - 1)[None, :, None]).clamp_min(0)
-        c = base[:, :, None, :] + self.corners[None, None, :, :]  # (N, L, 8, 3)
-        cx, cy, cz = c[..., 0], c[..., 1], c[..., 2]
-        r1 = (self.res + 1)[None, :, None]
-        dense_idx = cx + cy * r1 + cz * (r1 * r1)
-        hash_idx = (cx * _PRIMES_I32[0]) ^ (cy * _PRIMES_I32[1]) ^ (cz * _PRIMES_I32[2])
-        hash_idx = hash_idx & (self.table_size - 1)
-        idx = torch.where(self.dense[None, :, None], dense_idx, hash_idx) + self.offsets[None, :, None]
-        fc = self.corners.to(x.dtype)  # (8, 3)
-        w = frac[:, :, None, :] * fc + (1.0 - frac[:, :, None, :]) * (1.0 - fc)  # (N, L, 8, 3)
-        return idx, w.prod(dim=-1)
+        base_f = torch.minimum(torch.floor(pos), (self.res - 1)[None, :, None].to(x.dtype)).clamp_min(0.0)
+        frac = pos - base_f
+        base = base_f.to(torch.int32)
+        # per-axis lower/upper vertex (N, L, 3, 2) and weights (N, L, 3, 2)
+        v = torch.stack([base, base + 1], dim=-1)
+        w = torch.stack([1.0 - frac, frac], dim=-1)
+        wx, wy, wz = w[:, :, 0], w[:, :, 1], w[:, :, 2]
+        wts = (wz[:, :, :, None, None] * wy[:, :, None, :, None] * wx[:, :, None, None, :]).reshape(N, -1, 8)
+        nd = self.n_dense
+        parts = []
+        if nd > 0:
+            r1 = (self.res[:nd] + 1)[None, :, None]
+            vx, vy, vz = v[:, :nd, 0], v[:, :nd, 1] * r1, v[:, :nd, 2] * (r1 * r1)
+            parts.append((vz[:, :, :, None, None] + vy[:, :, None, :, None] + vx[:, :, None, None, :]).reshape(N, nd, 8))
+        if nd < self.n_levels:
+            vx = v[:, nd:, 0] * _PRIMES_I32[0]
+            vy = v[:, nd:, 1] * _PRIMES_I32[1]
+            vz = v[:, nd:, 2] * _PRIMES_I32[2]
+            h = (vz[:, :, :, None, None] ^ vy[:, :, None, :, None] ^ vx[:, :, None, None, :]) & (self.table_size - 1)
+            parts.append(h.reshape(N, self.n_levels - nd, 8))
+        idx = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)) + self.offsets[None, :, None]
+        return idx, wts
 
     def forward(self, x: Tensor) -> Tensor:
         """Encode points x (N, 3) in [0, 1]^3 → features (N, 2 L), levels coarse to fine."""
         x = x.float()
         idx, w = self.corner_indices_and_weights(x)
-        table_c = torch.view_as_complex(self.table)  # (L T,) complex64
-        feats = table_c[idx.reshape(-1).long()].reshape(idx.shape)  # (N, L, 8)
-        feats = (feats * w).sum(dim=-1) * self.level_weights  # (N, L)
-        return torch.view_as_real(feats).reshape(x.shape[0], 2 * self.n_levels)
+        table_c = torch.view_as_complex(self.table)  # (L T,) complex64: one 8-byte element per vertex
+        g = torch.view_as_real(table_c[idx.reshape(-1)].reshape(idx.shape))  # (N, L, 8, 2)
+        feats = (g * w[..., None]).sum(dim=2) * self.level_weights[None, :, None]  # (N, L, 2)
+        return feats.reshape(x.shape[0], 2 * self.n_levels)
 
 
 class NaiveHashEncoding(nn.Module):

@@ -338,6 +338,17 @@ def slice_of_yaw(yaw_rad: np.ndarray | float, geom: OrbitGeometry) -> np.ndarray
     return np.minimum((a / (TWO_PI / s)).astype(int), s - 1)
 
 
+def slice_of_position(position_m: np.ndarray, geom: OrbitGeometry) -> int:
+    """Slice index of a UAV at ``position_m`` (3,): by its azimuth about the orbit centre.
+
+    The near-RT SfM's sections can use this: a merge when a UAV leaves its slice.
+    """
+    d = np.asarray(position_m, dtype=float)[:2] - np.asarray(geom.center_m, dtype=float)[:2]
+    a = np.mod(np.arctan2(d[1], d[0]) - geom.offset_rad, TWO_PI)
+    s = geom.effective_slices
+    return int(min(int(a / (TWO_PI / s)), s - 1))
+
+
 def region_of_slice(slice_index: np.ndarray | int, geom: OrbitGeometry) -> np.ndarray:
     """Region index of slice indices (regions are runs of consecutive slices)."""
     return np.asarray(slice_index) // (geom.effective_slices // geom.regions)
@@ -351,7 +362,7 @@ def arc_samples(geom: OrbitGeometry, k: int, z_m: float) -> np.ndarray:
     return np.stack([geom.orbit_point(a, z_m) for a in az])
 
 
-def visibility(points_m: np.ndarray, normals: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry, max_incidence_deg: float) -> np.ndarray:
+def visibility(points_m: np.ndarray, normals: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry, max_incidence_deg: float, chunk: int = 16384) -> np.ndarray:
     """(R, N) bool: point j is visible from region k (the visibility rule of the module docstring)."""
     p = np.asarray(points_m, dtype=float)
     n = np.asarray(normals, dtype=float)
@@ -361,14 +372,14 @@ def visibility(points_m: np.ndarray, normals: np.ndarray, centroid_m: np.ndarray
     reg = region_of_azimuth(azimuths(p, centroid_m), geom.regions, geom.offset_rad)
     cos_max = np.cos(np.deg2rad(max_incidence_deg))
     for k in range(geom.regions):
-        idx = np.flatnonzero(reg == k)
-        if len(idx) == 0:
-            continue
         v = arc_samples(geom, k, geom.altitude_m)  # (S, 3)
-        rays = v[None, :, :] - p[idx, None, :]  # (n, S, 3)
-        rays /= np.linalg.norm(rays, axis=2, keepdims=True) + 1e-12
-        cos = np.einsum("nsk,nk->ns", rays, n[idx])
-        vis[k, idx] = cos.max(axis=1) > cos_max
+        all_idx = np.flatnonzero(reg == k)
+        for s in range(0, len(all_idx), chunk):  # bounded memory: chunk x S x 3 floats
+            idx = all_idx[s : s + chunk]
+            rays = v[None, :, :] - p[idx, None, :]  # (n, S, 3)
+            rays /= np.linalg.norm(rays, axis=2, keepdims=True) + 1e-12
+            cos = np.einsum("nsk,nk->ns", rays, n[idx])
+            vis[k, idx] = cos.max(axis=1) > cos_max
     return vis
 
 

@@ -144,7 +144,7 @@ class UavPlan:
 
 @dataclass(frozen=True)
 class CoverageDecision:
-    """The outcome of one coverage update."""
+    """The outcome of one coverage update (``threshold``: τ_coverage, or the gain policy's fraction)."""
 
     policy: str
     regions: tuple[RegionScore, ...]
@@ -154,6 +154,7 @@ class CoverageDecision:
     counts: dict[str, int] = field(default_factory=dict)
     min_separation_m: float | None = None
     iteration: int | None = None
+    threshold: float | None = None
 
     def to_json(self) -> dict:
         """The ``n3dr plan --json`` object (rounded so that output is stable)."""
@@ -174,6 +175,7 @@ class CoverageDecision:
         rec = self.to_json()
         rec.update(
             policy=self.policy,
+            tau=self.threshold,
             iteration=self.iteration,
             centroid_m=[round(v, 6) for v in self.centroid_m],
             points=[r.points for r in self.regions],
@@ -227,6 +229,9 @@ def decide(
     g = settings.geom
     if not states:
         raise PlanningError("no UAV states given")
+    for st in states:
+        if st.uav < 0 or not (np.isfinite(st.position_m).all() and np.isfinite(st.yaw_rad)) or len(st.position_m) != 3:
+            raise PlanningError(f"UAV {st.uav}: position {st.position_m} / yaw {st.yaw_rad} is not a finite pose with index >= 0")
     if len({s.uav for s in states}) != len(states):
         raise PlanningError("two UAV states share one index")
     if len(states) > g.regions:
@@ -260,8 +265,8 @@ def decide(
         terminate = static_steps_done >= int(np.ceil(settings.static_laps * g.regions / len(states)))
         if not terminate:
             target = tuple((current_region(s, g) + 1) % g.regions for s in states)
-            safe = plan_paths(states, target, g, c, settings.limits)
-            if safe is None:  # fall back to any safe assignment, nearest first
+            safe = plan_paths(states, target, g, c, settings.limits) if len(set(target)) == len(target) else None
+            if safe is None:  # fall back to any safe assignment of distinct regions, nearest first
                 safe = assign(states, ranked_tuples(np.zeros(g.regions), states, g), g, c, settings.limits)
     elif not terminate:
         if policy == "algorithm1":
@@ -280,6 +285,7 @@ def decide(
         counts=dict(prep.counts),
         min_separation_m=safe.min_separation_m if safe is not None else None,
         iteration=inp.iteration,
+        threshold=float(settings.gain_terminate_fraction) if policy == "gain" else float(settings.tau_coverage),
     )
 
 

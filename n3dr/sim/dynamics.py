@@ -217,9 +217,10 @@ class Vehicle:
         return ""
 
     def _crash(self, reason: str) -> None:
+        if not self.crashed:
+            self.crash_reason = reason
         self.crashed = True
         self.tumbled = True
-        self.crash_reason = reason
         self.stop_motors()
         self.flying = False
 
@@ -269,7 +270,7 @@ class Vehicle:
         self.pitch_rad = math.atan2(ax_b, G_MPS2) if self.motors_on else self.pitch_rad
         self.roll_rad = -math.atan2(ay_b, G_MPS2) if self.motors_on else self.roll_rad
         # contacts
-        hit = self._collides()
+        hit = "" if self.crashed else self._collides()  # a crashed drone tumbles down to the floor
         if hit and (self.motors_on or np.linalg.norm(self.vel_mps) > 0.05):
             self._crash(f"hit the {hit}")
             self.vel_mps = np.zeros(3)

@@ -89,13 +89,14 @@ class Estimator:
         p, rng = self.p, self.rng
         self.t_since_reset_s += dt_s
         nominal = self.nominal_var_m2()
-        # variance converges exponentially (tau 0.25 s) to its nominal level after a reset
-        self.var_p = nominal + (self.var_p - nominal) * math.exp(-dt_s / 0.25)
         if not measurements_ok:
+            # dead reckoning: the error random-walks and the filter's variance grows
             self.drift_vel = _ou_step(self.drift_vel, p.drift_vel_std_mps, 5.0, dt_s, rng)
             self.drift = self.drift + self.drift_vel * dt_s
-            self.var_p += 0.01 * dt_s
+            self.var_p += 0.02 * dt_s
         else:
+            # variance converges exponentially (tau 0.25 s) to its nominal level (after a reset too)
+            self.var_p = nominal + (self.var_p - nominal) * math.exp(-dt_s / 0.25)
             self.drift *= math.exp(-dt_s / 0.3)
             self.drift_vel[:] = 0.0
         if p.positioning == "loco":

@@ -121,6 +121,13 @@ class _Camera:
                 self.writer = None
             writer.close()
 
+    def warm_up(self) -> None:
+        """Build this thread's renderer now (on the camera thread)."""
+        from n3dr.sim.camera import Renderer
+
+        if getattr(self._local, "renderer", None) is None:
+            self._local.renderer = Renderer(self.lab.scene, self.lab.intrinsics, nthreads=1)
+
     def _render(self, T_world_cam: np.ndarray, vel: np.ndarray, yaw_rate: float) -> np.ndarray:
         from n3dr.sim.camera import Renderer, apply_sensor, image_motion_px
 
@@ -148,6 +155,8 @@ class _Camera:
             await lab.sleep_until_sim(next_t)
             next_t += period_s
             t = lab.sim_time_s()
+            if t > next_t:  # fell behind (slow render): drop frames like the real streamer, no burst
+                next_t = t + period_s
             if lab.faults.camera_disconnect_due(i, t) and not self.disconnected_by_fault:
                 self.disconnected_by_fault = True
                 lab.event("camera_disconnect", uav=i)
@@ -331,6 +340,8 @@ class VirtualLab:
             await self.astop()
             raise SimError(f"virtual lab cannot bind {host}: {e.strerror or e}",
                            hint="choose other ports (--crtp-base-port/--cpx-base-port) or stop the other lab") from None
+        # build each camera's renderer (ray-casting BVH) before reporting ready
+        await asyncio.gather(*(loop.run_in_executor(c.pool, c.warm_up) for c in self._cameras))
         self._wall0 = time.monotonic()
         self.started = True
         self._tasks.append(asyncio.create_task(self._physics()))

@@ -110,6 +110,7 @@ async def test_adapter_plans_on_the_latest_cloud_and_records(make_settings, cyli
     d = await mgr.next_decision(timeout_s=30.0)
     assert d.iteration == 3 and not d.terminate and 0 in [wp.region for wp in d.plans]
     assert records[-1]["iteration"] == 3 and records[-1]["policy"] == "algorithm1" and len(records) == 1
+    assert records[-1]["tau"] == 300 and records[-1]["points"][0] < 50 and records[-1]["min_separation_m"] >= 0.5
     mgr.update_uav(UavState(0, d.plans[0].position_m, d.plans[0].yaw_rad))
     mgr.submit(_input(pts, 4))  # complete: terminate ends run()
     final = await mgr.next_decision(timeout_s=30.0)
@@ -140,5 +141,7 @@ def test_reads_the_near_rt_sfm_output_format(tmp_path, cylinder):
     (d / "cameras.json").write_text(json.dumps(doc))
     inp = sfm_update(d)
     assert inp.iteration == 12 and inp.normals is None
-    assert np.allclose(inp.points_m, pts[:500], atol=1e-6)  # float32 in the PLY
+    got = inp.points_m[np.lexsort(inp.points_m.T)]  # pycolmap writes its own point order
+    want = pts[:500][np.lexsort(pts[:500].T)]
+    assert np.allclose(got, want, atol=1e-6)  # float32 in the PLY
     assert inp.camera_centers_m.tolist() == [[1.0, 0.0, 1.0]]

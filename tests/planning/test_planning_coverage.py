@@ -15,6 +15,7 @@ from n3dr.planning.coverage import (
     estimate_centroid,
     region_of_azimuth,
     region_of_slice,
+    slice_of_position,
     slice_of_yaw,
     visibility,
 )
@@ -139,6 +140,9 @@ def test_slices_group_into_regions():
     assert int(slice_of_yaw(np.deg2rad(190.0), g)) == 0
     assert int(region_of_slice(slice_of_yaw(np.deg2rad(190.0 + 50.0), g), g)) == 1
     assert region_of_azimuth(np.deg2rad([1, 46, 359]), 8).tolist() == [0, 1, 7]
+    # a UAV at azimuth 100 deg is in slice 6 (15 deg slices) of region 2 (45 deg regions)
+    at = [np.cos(np.deg2rad(100.0)), np.sin(np.deg2rad(100.0)), 1.0]
+    assert slice_of_position(at, g) == 6 and int(region_of_slice(6, g)) == 2
     g7 = OrbitGeometry(center_m=(0, 0, 0), radius_m=1.0, altitude_m=1.0, delta_z_m=0.1, regions=7, slices=24)
     assert g7.effective_slices == 28  # rounded up so every region has whole slices
 

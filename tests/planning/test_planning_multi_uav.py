@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as hs
 
 from n3dr.planning import synthetic as syn
 from n3dr.planning.assignment import UavState, plan_paths
@@ -153,3 +155,33 @@ def test_uavs_on_the_floor_climb_into_the_fence_then_stay_inside(make_settings, 
         assert first[2] == pytest.approx(1.0 + 0.1 * wp.uav)  # straight up/over onto the orbit first
         for w in wp.path:
             assert (np.asarray(w.position_m) >= lo).all() and (np.asarray(w.position_m) <= hi).all()
+
+
+@settings(max_examples=30, deadline=None, derandomize=True)
+@given(
+    regions=hs.sampled_from([2, 4, 6, 8]),
+    a0=hs.floats(0.0, 2 * np.pi),
+    gap=hs.floats(0.6, 2 * np.pi - 0.6),
+    t0=hs.integers(0, 7),
+    t1=hs.integers(0, 7),
+)
+def test_any_returned_plan_is_separated_feasible_and_fenced(regions, a0, gap, t0, t1):
+    from n3dr.config import load_config
+    from n3dr.planning.policies import settings_from_config
+
+    s = settings_from_config(load_config(overrides={"mission.regions": regions}))
+    g, lim, c = s.geom, s.limits, np.array([0.0, 0.0, 0.2])
+    k0, k1 = t0 % regions, t1 % regions
+    if k0 == k1:
+        k1 = (k1 + 1) % regions
+    states = [_state(g, 0, a0), _state(g, 1, a0 + gap)]
+    plan = plan_paths(states, (k0, k1), g, c, lim)
+    # with a 1 m orbit, 0.5 m separation and distinct regions a safe plan always exists
+    assert plan is not None
+    times, sampled = _resample(plan, s, c)
+    d0 = np.linalg.norm(np.subtract(states[0].position_m, states[1].position_m))
+    d = min_pairwise_distance([q for q, _ in sampled])
+    assert d.min() >= min(lim.min_separation_m, d0) - 1e-3
+    for q, yaw in sampled:
+        v, w = max_rates(q, yaw, times)
+        assert v <= lim.max_speed_mps * 1.001 and w <= lim.max_yaw_rate_radps * 1.001

@@ -29,6 +29,11 @@ def test_static_advances_one_region_ccw_and_stops_after_a_lap(make_settings, cyl
     assert decide(CoverageInput(p), states, s, static_steps_done=1).terminate is False
     done = decide(CoverageInput(p), states, s, static_steps_done=2)
     assert done.terminate and done.plans == ()
+    # two UAVs in one region would both step to the same next one: they get distinct regions
+    g = s.geom
+    same = [_state(g, 0, 0.2), _state(g, 1, 1.3)]  # both in region 0, 0.9 m apart
+    d2 = decide(CoverageInput(p), same, s)
+    assert len({wp.region for wp in d2.plans}) == 2
 
 
 def test_unknown_policy_and_bad_states(make_settings, cylinder):
@@ -38,6 +43,8 @@ def test_unknown_policy_and_bad_states(make_settings, cylinder):
         decide(CoverageInput(pts), opposing_starts(s.geom, 1), s, policy="best")
     with pytest.raises(PlanningError, match="share"):
         decide(CoverageInput(pts), [UavState(0, (1, 0, 1)), UavState(0, (-1, 0, 1))], s)
+    with pytest.raises(PlanningError, match="not a finite pose"):
+        decide(CoverageInput(pts), [UavState(0, (np.nan, 0, 1))], s)
     s2 = make_settings(mission__regions=1)
     with pytest.raises(PlanningError, match="at least 2 regions"):
         decide(CoverageInput(pts), opposing_starts(s2.geom, 2), s2)

@@ -33,20 +33,41 @@ def _receive_frame(cpx: CPX, timeout_s: float = 10.0) -> tuple[tuple, bytes, lis
     return hdr, bytes(buf), lps
 
 
-def _connect(port: int) -> tuple[CPX, SocketTransport]:
-    tr = SocketTransport("127.0.0.1", port)
-    return CPX(tr), tr
+class _Client:
+    """cflib's CPX over a SocketTransport; ``close`` first stops cflib's router thread (which
+    otherwise spins printing errors after the socket closes)."""
+
+    def __init__(self, port: int) -> None:
+        self.tr = SocketTransport("127.0.0.1", port)
+        self.cpx = CPX(self.tr)
+
+    def disconnect(self) -> None:
+        self.cpx._router._connected = False
+        self.tr.disconnect()
 
 
-def test_cflib_cpx_decodes_frames_at_the_true_pose(make_lab):
-    lab = make_lab(rtf=1.0, sensor_noise_std=2.0, motion_blur=False)
+def _connect(port: int) -> tuple[CPX, _Client]:
+    c = _Client(port)
+    return c.cpx, c
+
+
+def test_cflib_cpx_decodes_frames_at_the_true_pose(make_lab, tmp_path):
+    from n3dr.session import read_jsonl
+
+    lab = make_lab(rtf=1.0, sensor_noise_std=2.0, motion_blur=False, truth_dir=tmp_path / "truth")
     lab.teleport(0, (-1.0, 0.1, 1.0), yaw_rad=-0.1)  # hovering, camera towards the object
     cpx, tr = _connect(lab.cpx_ports[0])
     try:
         hdr, data, lps = _receive_frame(cpx)
-        T = lab.true_T_world_cam(0)
+        time.sleep(0.1)
     finally:
         tr.disconnect()
+    truth = read_jsonl(tmp_path / "truth" / "frames.jsonl").records
+    assert truth and truth[0]["uav"] == 0 and truth[0]["index"] == 0
+    T = np.array(truth[0]["T_world_cam"])
+    assert np.linalg.norm(np.array(truth[0]["position_m"]) - [-1.0, 0.1, 1.0]) < 0.03  # hover wobble
+    assert truth[0]["t"] >= truth[0]["t_capture"]
+    assert (tmp_path / "truth" / "object.ply").exists() and (tmp_path / "truth" / "object_mesh.ply").exists()
     magic, w, h, depth, fmt, size = hdr
     assert (magic, w, h, depth, fmt, size) == (0xBC, 324, 244, 1, 0, 324 * 244)
     assert lps[0] and lps[-1] and not any(lps[1:-1])  # header and last chunk flagged lastPacket
@@ -96,34 +117,34 @@ def test_one_client_at_a_time_and_frame_rate(make_lab):
 
 
 @pytest.mark.parametrize("fmt", ["raw", "jpeg"])
-def test_colour_camera_raw_bayer_and_jpeg(make_lab, fmt):
+def test_colour_camera_raw_bayer_and_jpeg(make_lab, fmt, tmp_path):
     from n3dr.config import CameraConfig
-    from n3dr.sim.config import SimConfig
-    from n3dr.sim.lab import VirtualLab
+    from n3dr.session import read_jsonl
 
-    sim = SimConfig(real_time_factor=1.0, camera_format=fmt, sensor_noise_std=0.0, motion_blur=False)
-    lab = VirtualLab(sim, n_uavs=1, camera=CameraConfig(mode="rgb"), crtp_ports=[0], cpx_ports=[0])
-    with lab:
-        lab.teleport(0, (-1.0, 0.0, 1.0), 0.0)
-        cpx, tr = _connect(lab.cpx_ports[0])
-        try:
-            hdr, data, _ = _receive_frame(cpx)
-            T = lab.true_T_world_cam(0)
-        finally:
-            tr.disconnect()
+    lab = make_lab(rtf=1.0, camera_format=fmt, sensor_noise_std=0.0, motion_blur=False, camera=CameraConfig(mode="rgb"),
+                   truth_dir=tmp_path)
+    lab.teleport(0, (-1.0, 0.0, 1.0), 0.0)
+    cpx, tr = _connect(lab.cpx_ports[0])
+    try:
+        hdr, data, _ = _receive_frame(cpx)
+        time.sleep(0.1)
+    finally:
+        tr.disconnect()
+    T = np.array(read_jsonl(tmp_path / "frames.jsonl").records[0]["T_world_cam"])
     ref = Renderer(lab.scene, lab.intrinsics).render(T).rgb
+
+    def blur(im):  # demosaicing and JPEG chroma subsampling differ only at the speckle's edges
+        return cv2.GaussianBlur(im.astype(np.float32), (7, 7), 2.0)
+
     if fmt == "raw":
         assert hdr[4] == 0 and hdr[5] == 324 * 244
         bgr = cv2.cvtColor(np.frombuffer(data, np.uint8).reshape(244, 324), cv2.COLOR_BayerBG2BGR)
-        # smooth regions demosaic exactly; the speckle's edges do not: compare blurred images
-        blur = lambda im: cv2.GaussianBlur(im.astype(np.float32), (7, 7), 2.0)  # noqa: E731
-        err = np.abs(blur(bgr[..., ::-1]) - blur(ref)).mean()
-        assert err < 6.0
     else:
         assert hdr[4] == 1 and hdr[5] == len(data)
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         assert bgr.shape == (244, 324, 3)
-        assert np.abs(bgr[..., ::-1].astype(np.float32) - ref).mean() < 10.0  # JPEG q85 on speckle
+    err = np.abs(blur(bgr[..., ::-1]) - blur(ref)).mean()
+    assert err < 6.0  # grey levels of 255, after a sigma-2 px blur
     # colour really is colour: the channels differ
     assert np.abs(bgr[..., 0].astype(int) - bgr[..., 2]).mean() > 3
 

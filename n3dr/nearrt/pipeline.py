@@ -1,0 +1,433 @@
+"""The streaming SfM pipeline: the asyncio component the mission daemon drives.
+
+::
+
+    async with SfmPipeline(cfg, work_dir=..., image_root=..., merges_dir=s.sfm_dir, journal=s, rel_root=s.path) as sfm:
+        await sfm.submit(Frame(key, path, uav=0, section=2, camera=K, prior_m=(x, y, z)))
+        merge = await sfm.next_merge()      # MergeOutcome: sfm/<iteration>/ written
+        ...
+        final = await sfm.finish(out_dir)   # last merge + global refinement
+
+Data flow per frame: a worker process extracts SIFT (preprocessed, checked) → the owner
+process writes it into the database → a worker matches it against its nearest images by
+UAV position plus the most recent ones and verifies the pairs → the owner writes the
+matches and registers every ready image (PnP, triangulation, local BA). Merges (a UAV
+left its section, or no image for ``idle_merge_s``) wait for their images, then the
+owner aligns the model to the UAV positions and writes ``sfm/<iteration>/``; each
+merge's latency (last image in → cloud out) goes to the journal as ``sfm_update``.
+Bad input never raises: it is skipped with a reason (journal ``sfm_skip``, ``skipped``).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from n3dr.errors import N3drError
+from n3dr.geometry import CameraIntrinsics
+from n3dr.nearrt.config import SfmConfig
+from n3dr.nearrt.jobs import (
+    CameraSpec,
+    ExtractJob,
+    FeatureResult,
+    FeatureSettings,
+    ImageItem,
+    MatchJob,
+    MatchResult,
+    MatchSettings,
+    MergeReport,
+    RegisterReport,
+)
+from n3dr.nearrt.pool import ProcessPool, call_owner, call_sfm, owner_init, worker_init
+from n3dr.nearrt.triggers import MergeTrigger, select_match_candidates
+from n3dr.session import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+
+class SfmError(N3drError):
+    """The near-RT SfM pipeline cannot go on (a merge timed out, the owner keeps dying)."""
+
+
+@dataclass(frozen=True)
+class Frame:
+    """One captured image handed to the pipeline."""
+
+    key: str
+    """Unique image name, relative to the pipeline's ``image_root`` (POSIX)."""
+    path: str
+    uav: int = 0
+    section: int | None = None
+    camera: CameraIntrinsics | None = None
+    """Calibrated intrinsics; ``None`` = unknown (estimated by bundle adjustment)."""
+    prior_m: tuple[float, float, float] | None = None
+    """UAV position (world, metres) when captured; ``None`` or non-finite = no prior."""
+
+
+@dataclass(frozen=True)
+class MergeOutcome:
+    """What one merge produced (also the ``sfm_update`` journal record)."""
+
+    iteration: int
+    out_dir: str
+    trigger: str
+    n_images: int
+    """Images received since the previous merge."""
+    num_images: int
+    """Images in the database so far."""
+    num_reg: int
+    num_points: int
+    mean_reproj_error_px: float
+    latency_s: float
+    """From the last image of the merge submitted to the cloud written."""
+    merge_s: float
+    """Time the owner spent on the merge itself (alignment, checks, writing)."""
+    aligned: str
+    prior_error_median_m: float | None
+    resolved_from_scratch: bool
+    reason: str
+
+
+@dataclass
+class _Pending:
+    frame: Frame
+    t_in: float
+    done: asyncio.Future[None]
+
+
+class SfmPipeline:
+    """Streaming incremental SfM on a worker pool plus one owner process."""
+
+    def __init__(
+        self,
+        cfg: SfmConfig,
+        *,
+        work_dir: str | Path,
+        image_root: str | Path,
+        merges_dir: str | Path,
+        journal: Any | None = None,
+        rel_root: str | Path | None = None,
+    ) -> None:
+        """``journal``: anything with ``journal_event(event, **fields)`` (a :class:`Session`);
+        ``rel_root``: paths in journal records are written relative to it (the session folder)."""
+        self.cfg = cfg
+        self.work_dir = Path(work_dir)
+        self.image_root = Path(image_root)
+        self.merges_dir = Path(merges_dir)
+        self.journal = journal
+        self.rel_root = Path(rel_root).resolve() if rel_root is not None else None
+        self.workers = ProcessPool(cfg.workers, initializer=worker_init, retries=cfg.job_retries, name="sfm-workers")
+        self.owner = ProcessPool(
+            1,
+            initializer=owner_init,
+            initargs=(str(self.work_dir), str(self.image_root), cfg.model_dump(mode="json")),
+            retries=cfg.job_retries,
+            name="sfm-owner",
+        )
+        self.trigger = MergeTrigger(cfg.idle_merge_s)
+        self.skipped: list[dict[str, Any]] = []
+        self.merges: list[MergeOutcome] = []
+        self.registered: set[str] = set()
+        self._settings = FeatureSettings(
+            preprocess=cfg.preprocess.model_dump(mode="json"),
+            max_image_size_px=cfg.max_image_size_px,
+            max_num_features=cfg.max_num_features,
+            first_octave=cfg.sift_first_octave,
+            peak_threshold=cfg.sift_peak_threshold,
+            min_features=cfg.min_features,
+            blank_std_max=cfg.blank_std_max,
+            black_mean_max=cfg.black_mean_max,
+        )
+        self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers)
+        self._keys: set[str] = set()
+        self._digests: dict[str, str] = {}
+        self._ingested: list[tuple[str, str, CameraSpec]] = []
+        self._ingested_priors: list[tuple[float, float, float] | None] = []
+        self._since_merge: list[_Pending] = []
+        self._reg_waiters: dict[str, asyncio.Future[bool]] = {}
+        self._register_wake = asyncio.Event()
+        self._slots = asyncio.Semaphore(cfg.max_pending_frames)
+        self._merge_lock = asyncio.Lock()
+        self._merge_queue: asyncio.Queue[MergeOutcome] = asyncio.Queue(maxsize=1024)
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._bg: list[asyncio.Task[Any]] = []
+        self._iteration = 0
+        self._closed = False
+        self.timings: dict[str, float] = {"extract_s": 0.0, "match_s": 0.0, "register_s": 0.0, "global_s": 0.0}
+
+    # -- lifecycle
+    async def start(self) -> SfmPipeline:
+        self.work_dir.mkdir(parents=True, exist_ok=True)
+        self.merges_dir.mkdir(parents=True, exist_ok=True)
+        existing = [int(p.name) for p in self.merges_dir.iterdir() if p.is_dir() and p.name.isdigit()]
+        self._iteration = max(existing, default=-1) + 1
+        self.workers.start()
+        self.owner.start()
+        await self.owner.run(call_owner, "unregistered")  # opens the database now
+        self._bg = [
+            asyncio.create_task(self._register_loop(), name="sfm-register"),
+            asyncio.create_task(self._idle_loop(), name="sfm-idle"),
+        ]
+        return self
+
+    async def __aenter__(self) -> SfmPipeline:
+        return await self.start()
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for t in self._bg:
+            t.cancel()
+        for t in list(self._tasks):
+            t.cancel()
+        await asyncio.gather(*self._bg, *self._tasks, return_exceptions=True)
+        await asyncio.to_thread(self.workers.close)
+        await asyncio.to_thread(self.owner.close)
+
+    # -- public API
+    async def submit(self, frame: Frame) -> None:
+        """Hand over one frame (returns once it is queued; waits while the pipeline is full)."""
+        if self._closed:
+            raise SfmError("the SfM pipeline is closed")
+        now = time.monotonic()
+        if frame.key in self._keys:
+            self._skip(frame.key, "duplicate frame name")
+            return
+        self._keys.add(frame.key)
+        prior = frame.prior_m
+        if prior is not None and not (len(prior) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in prior)):
+            self._skip(frame.key, f"non-finite position prior {list(prior)}; image used without it", what="prior")
+            prior = None
+        elif prior is None and self.cfg.use_pose_priors and frame.camera is not None:
+            self._skip(frame.key, "no position prior; image used without it", what="prior")
+        frame = Frame(frame.key, frame.path, frame.uav, frame.section, frame.camera,
+                      tuple(float(v) for v in prior) if prior is not None else None)  # type: ignore[arg-type]
+        if self.trigger.on_frame(frame.uav, frame.section, now) == "section":
+            self._schedule_merge("section")
+        await self._slots.acquire()
+        self.trigger.count()
+        p = _Pending(frame, now, asyncio.get_running_loop().create_future())
+        self._since_merge.append(p)
+        self._spawn(self._process(p))
+
+    async def next_merge(self, timeout_s: float | None = None) -> MergeOutcome:
+        """Wait for the next merge (in order)."""
+        return await asyncio.wait_for(self._merge_queue.get(), timeout_s)
+
+    async def merge_now(self, trigger: str = "manual") -> MergeOutcome | None:
+        """Merge whatever arrived since the last merge and return the outcome (None if nothing)."""
+        return await self._merge(trigger)
+
+    async def finish(self, out_dir: str | Path) -> MergeReport:
+        """End of capture: merge the rest, then the final model (global refinement) to ``out_dir``."""
+        await self._merge("final")
+        rep: MergeReport = await self.owner.run(call_owner, "finalize", str(out_dir))
+        for name in await self.owner.run(call_owner, "unregistered"):
+            if not any(s["file"] == name for s in self.skipped):
+                self._skip(name, "not registered (too few verified matches to the model)", what="unregistered")
+        self.registered = set(rep.registered)
+        return rep
+
+    # -- internals
+    def _spawn(self, coro: Any) -> asyncio.Task[Any]:
+        t = asyncio.create_task(coro)
+        self._tasks.add(t)
+        t.add_done_callback(self._tasks.discard)
+        return t
+
+    def _skip(self, key: str, reason: str, *, what: str = "image") -> None:
+        rec = {"file": key, "what": what, "reason": reason}
+        self.skipped.append(rec)
+        if self.journal is not None:
+            self.journal.journal_event("sfm_skip", **rec)
+
+    async def _process(self, p: _Pending) -> None:
+        fr = p.frame
+        try:
+            res: FeatureResult = await self.workers.run(
+                call_sfm, "extract_features",
+                ExtractJob(fr.key, fr.path, str(self.work_dir / "features" / (fr.key + ".npz")), self._settings),
+            )
+            self.timings["extract_s"] += res.elapsed_s
+            if res.skip_reason:
+                self._skip(fr.key, res.skip_reason)
+                return
+            dup = self._digests.get(res.digest)
+            if dup is not None:
+                self._skip(fr.key, f"duplicate of {dup}")
+                return
+            self._digests[res.digest] = fr.key
+            spec = (
+                CameraSpec.from_intrinsics(fr.camera, self.cfg.camera_model)
+                if fr.camera is not None
+                else CameraSpec.unknown(res.width, res.height)
+            )
+            assert res.feature_path is not None
+            await self.owner.run(call_owner, "add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m))
+            cands = select_match_candidates(
+                fr.prior_m, self._ingested_priors,
+                n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
+                n_recent_no_prior=self.cfg.match_recent_no_prior,
+                loop_stride=self.cfg.match_loop_stride, loop_max=self.cfg.match_loop_max,
+            )
+            others = tuple(self._ingested[i] for i in cands)
+            self._ingested.append((fr.key, res.feature_path, spec))
+            self._ingested_priors.append(fr.prior_m)
+            path = None
+            if others:
+                mr: MatchResult = await self.workers.run(
+                    call_sfm, "match_image",
+                    MatchJob(fr.key, res.feature_path, spec, others,
+                             str(self.work_dir / "matches" / (fr.key + ".pkl")), self._match_settings),
+                )
+                self.timings["match_s"] += mr.elapsed_s
+                path = mr.out_path
+            waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
+            self._reg_waiters[fr.key] = waiter
+            await self.owner.run(call_owner, "add_matches", path, fr.key)
+            self._register_wake.set()
+            await waiter
+        except asyncio.CancelledError:
+            raise
+        except N3drError as e:
+            self._skip(fr.key, f"failed: {e.one_line()}")
+        except Exception as e:  # a bug or an unexpected library error: keep the pipeline alive
+            log.exception("sfm: frame %s failed", fr.key)
+            self._skip(fr.key, f"failed: {type(e).__name__}: {e}")
+        finally:
+            self._reg_waiters.pop(fr.key, None)
+            if not p.done.done():
+                p.done.set_result(None)
+            self._slots.release()
+
+    async def _register_loop(self) -> None:
+        while True:
+            await self._register_wake.wait()
+            self._register_wake.clear()
+            try:
+                rep: RegisterReport = await self.owner.run(call_owner, "register")
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                log.exception("sfm: registration failed")
+                for fut in self._reg_waiters.values():
+                    if not fut.done():
+                        fut.set_exception(SfmError(f"registration failed: {e}"))
+                continue
+            self.timings["register_s"] += rep.elapsed_s
+            self.registered.update(rep.registered)
+            for k in rep.attempted:
+                fut = self._reg_waiters.get(k)
+                if fut is not None and not fut.done():
+                    fut.set_result(k in rep.registered)
+            for k in rep.given_up:
+                self._skip(k, f"not registered after {self.cfg.max_reg_trials} attempts", what="unregistered")
+            if any(not f.done() for f in self._reg_waiters.values()):
+                self._register_wake.set()
+
+    async def _idle_loop(self) -> None:
+        period = min(0.25, self.cfg.idle_merge_s / 4)
+        while True:
+            await asyncio.sleep(period)
+            if self.trigger.idle_due(time.monotonic()) and not self._merge_lock.locked():
+                self._schedule_merge("idle")
+
+    def _schedule_merge(self, trigger: str) -> None:
+        batch = self._take_batch()
+        if batch:
+            self._spawn(self._merge(trigger, batch))
+
+    def _take_batch(self) -> list[_Pending]:
+        batch, self._since_merge = self._since_merge, []
+        self.trigger.merged()
+        return batch
+
+    async def _merge(self, trigger: str, batch: list[_Pending] | None = None) -> MergeOutcome | None:
+        if batch is None:
+            batch = self._take_batch()
+        if not batch:
+            return None
+        t_last_in = max(p.t_in for p in batch)
+        async with self._merge_lock:
+            try:
+                await asyncio.wait_for(asyncio.gather(*(p.done for p in batch)), self.cfg.merge_timeout_s)
+            except TimeoutError:
+                raise SfmError(f"merge waited more than {self.cfg.merge_timeout_s} s for its images") from None
+            it = self._iteration
+            self._iteration += 1
+            out = self.merges_dir / f"{it:04d}"
+            rep: MergeReport = await self.owner.run(call_owner, "merge", it, str(out))
+            latency = time.monotonic() - t_last_in
+            m = MergeOutcome(
+                it, str(out), trigger, len(batch), rep.num_images, rep.num_reg, rep.num_points,
+                rep.mean_reproj_error_px, latency, rep.elapsed_s, rep.aligned, rep.prior_error_median_m,
+                rep.resolved_from_scratch, rep.reason,
+            )
+            self.registered = set(rep.registered)
+            self.merges.append(m)
+            rec = asdict(m)
+            if self.rel_root is not None and out.resolve().is_relative_to(self.rel_root):
+                rec["out_dir"] = out.resolve().relative_to(self.rel_root).as_posix()
+            if self.journal is not None:
+                self.journal.journal_event("sfm_update", **_finite(rec))
+            if rep.num_reg > 0:
+                atomic_write_json(self.merges_dir / "latest.json", {"iteration": it, "dir": out.name, **_finite(rec)})
+            with contextlib.suppress(asyncio.QueueFull):
+                self._merge_queue.put_nowait(m)
+            # Global refinement as the model grows, after the cloud is out (off the latency path).
+            if await self.owner.run(call_owner, "needs_global_refinement"):
+                self.timings["global_s"] += await self.owner.run(call_owner, "refine_global")
+            return m
+
+
+def _finite(d: dict[str, Any]) -> dict[str, Any]:
+    """JSON-safe copy: NaN/inf become None."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: float) -> dict[str, Any]:
+    """The ``stats.json`` document of a replay."""
+    lat = [m.latency_s for m in pipeline.merges]
+    return _finite_deep(
+        {
+            "registered": final.num_reg,
+            "total": total,
+            "registered_ratio": final.num_reg / total if total else 0.0,
+            "num_points": final.num_points,
+            "mean_reproj_error_px": final.mean_reproj_error_px,
+            "aligned": final.aligned,
+            "prior_error_median_m": final.prior_error_median_m,
+            "merge_latencies_s": lat,
+            "merges": [asdict(m) for m in pipeline.merges],
+            "skipped": pipeline.skipped,
+            "timings_s": {**pipeline.timings, "wall_s": wall_s},
+            "worker_restarts": pipeline.workers.restarts,
+            "owner_restarts": pipeline.owner.restarts,
+        }
+    )
+
+
+def _finite_deep(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_deep(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_deep(v) for v in o]
+    return o
+
+
+def write_stats(path: Path, stats: dict[str, Any]) -> None:
+    atomic_write_json(path, stats)
+    json.loads(Path(path).read_text())  # fail loudly here rather than in a reader

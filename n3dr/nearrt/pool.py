@@ -1,0 +1,144 @@
+"""Restartable process pools for the near-RT SfM (stdlib only at import time).
+
+:class:`ProcessPool` wraps a ``ProcessPoolExecutor`` (spawned processes): ``await
+pool.run(fn, *args)`` runs ``fn`` in a worker and, when a worker process dies (the whole
+executor breaks, as ``concurrent.futures`` does), starts a fresh executor and resubmits
+every job that was in flight, up to ``retries`` times each: nothing is lost.
+
+The module is imported by the child processes before anything else, so it must not
+import numpy or pycolmap at module level: the initializers first pin every thread pool
+(OpenMP, OpenBLAS, MKL) to one thread, then the jobs import :mod:`n3dr.nearrt.sfm`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import functools
+import logging
+import multiprocessing
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
+from typing import Any
+
+from n3dr.errors import N3drError
+
+log = logging.getLogger(__name__)
+
+_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
+
+
+class WorkerCrashed(N3drError):
+    """A job killed its worker process more times than the pool retries."""
+
+
+def single_thread_env() -> None:
+    """Pin the numeric libraries of this process to one thread (call before importing them)."""
+    for k in _THREAD_ENV:
+        os.environ[k] = "1"
+
+
+def worker_init() -> None:
+    """Initializer of feature/matching workers."""
+    single_thread_env()
+
+
+def owner_init(work_dir: str, image_root: str, cfg_json: dict[str, Any]) -> None:
+    """Initializer of the owner process: single-threaded, then open the live model."""
+    single_thread_env()
+    from n3dr.nearrt import sfm
+
+    sfm.owner_init(work_dir, image_root, cfg_json)
+
+
+def call_sfm(name: str, job: Any) -> Any:
+    """Trampoline run in a worker: ``n3dr.nearrt.sfm.<name>(job)``."""
+    from n3dr.nearrt import sfm
+
+    return getattr(sfm, name)(job)
+
+
+def call_owner(method: str, *args: Any) -> Any:
+    """Trampoline run in the owner process: ``LiveModel.<method>(*args)``."""
+    from n3dr.nearrt import sfm
+
+    return sfm.owner_call(method, *args)
+
+
+class ProcessPool:
+    """``n_workers`` spawned processes; a dead worker is replaced and its jobs resubmitted."""
+
+    def __init__(
+        self,
+        n_workers: int,
+        *,
+        initializer: Callable[..., None] = worker_init,
+        initargs: tuple[Any, ...] = (),
+        retries: int = 2,
+        name: str = "pool",
+    ) -> None:
+        self.n_workers = int(n_workers)
+        self.initializer = initializer
+        self.initargs = initargs
+        self.retries = int(retries)
+        self.name = name
+        self.restarts = 0
+        self._executor: ProcessPoolExecutor | None = None
+        self._generation = 0
+
+    def _ensure(self) -> tuple[ProcessPoolExecutor, int]:
+        if self._executor is None:
+            self._executor = ProcessPoolExecutor(
+                max_workers=self.n_workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=self.initializer,
+                initargs=self.initargs,
+            )
+        return self._executor, self._generation
+
+    def _restart(self, generation: int) -> None:
+        if generation != self._generation:
+            return  # another job already replaced the broken executor
+        ex = self._executor
+        self._executor = None
+        self._generation += 1
+        self.restarts += 1
+        log.warning("%s: a worker process died; starting a fresh pool (restart %d)", self.name, self.restarts)
+        if ex is not None:
+            ex.shutdown(wait=False, cancel_futures=True)
+
+    def start(self) -> None:
+        """Start the executor now (processes are spawned on first use)."""
+        self._ensure()
+
+    async def run(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run ``fn(*args)`` in a worker process; resubmit if the worker dies."""
+        loop = asyncio.get_running_loop()
+        attempt = 0
+        while True:
+            ex, gen = self._ensure()
+            try:
+                return await loop.run_in_executor(ex, functools.partial(fn, *args))
+            except BrokenProcessPool:
+                attempt += 1
+                self._restart(gen)
+                if attempt > self.retries:
+                    raise WorkerCrashed(
+                        f"{self.name}: job {getattr(fn, '__name__', fn)}{args[:1]} killed its worker {attempt} times"
+                    ) from None
+            except RuntimeError as e:  # submitted while a broken executor was being shut down
+                if "shutdown" not in str(e) and "broken" not in str(e).lower():
+                    raise
+                self._restart(gen)
+
+    def pids(self) -> list[int]:
+        """Process ids of the live workers (for monitoring and the crash test)."""
+        ex = self._executor
+        procs = getattr(ex, "_processes", None) or {}
+        return [p.pid for p in procs.values() if p.is_alive()]
+
+    def close(self) -> None:
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None

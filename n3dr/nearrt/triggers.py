@@ -1,0 +1,82 @@
+"""Merge triggers (the paper's) and match-candidate selection: pure logic, no I/O."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass
+class MergeTrigger:
+    """Decides when the images received so far are merged into the model.
+
+    * ``section``: a UAV's frame carries a different section than its previous frame
+      (the UAV left a section: merge the images captured before this frame);
+    * ``idle``: no image has arrived for ``idle_merge_s`` seconds.
+    """
+
+    idle_merge_s: float
+    _section_of: dict[int, int | None] = field(default_factory=dict)
+    _last_arrival_s: float | None = None
+    pending: int = 0
+    """Images received since the last merge."""
+
+    def on_frame(self, uav: int, section: int | None, now_s: float) -> str | None:
+        """Call for each new frame *before* counting it; returns ``"section"`` when a merge is due."""
+        reason = None
+        if uav in self._section_of and section != self._section_of[uav] and self.pending > 0:
+            reason = "section"
+        self._section_of[uav] = section
+        self._last_arrival_s = now_s
+        return reason
+
+    def count(self) -> None:
+        """Count the frame just seen (after a possible merge was scheduled)."""
+        self.pending += 1
+
+    def idle_due(self, now_s: float) -> bool:
+        """True when images are waiting and none has arrived for ``idle_merge_s``."""
+        return (
+            self.pending > 0
+            and self._last_arrival_s is not None
+            and now_s - self._last_arrival_s >= self.idle_merge_s
+        )
+
+    def merged(self) -> None:
+        self.pending = 0
+
+
+def select_match_candidates(
+    prior_m: tuple[float, float, float] | None,
+    priors: list[tuple[float, float, float] | None],
+    *,
+    n_neighbors: int,
+    n_recent: int,
+    n_recent_no_prior: int,
+    loop_stride: int,
+    loop_max: int,
+) -> list[int]:
+    """Indices into ``priors`` (the images ingested so far, in order) to match a new image with.
+
+    With a position prior: the ``n_recent`` latest images plus the ``n_neighbors`` nearest
+    by position among the others. Without: the ``n_recent_no_prior`` latest plus every
+    ``loop_stride``-th older image (at most ``loop_max``, newest first) for loop closure.
+    """
+    n = len(priors)
+    if n == 0:
+        return []
+    if prior_m is None:
+        recent = list(range(max(0, n - n_recent_no_prior), n))
+        older = list(range(0, max(0, n - n_recent_no_prior)))
+        loop = older[::-1][::loop_stride][:loop_max]
+        return sorted(set(recent) | set(loop))
+    recent = list(range(max(0, n - n_recent), n))
+    chosen = set(recent)
+    idx = [i for i, p in enumerate(priors) if p is not None and i not in chosen]
+    if idx and n_neighbors > 0:
+        pts = np.asarray([priors[i] for i in idx], dtype=float)
+        d = np.linalg.norm(pts - np.asarray(prior_m, dtype=float), axis=1)
+        for j in np.argsort(d, kind="stable")[:n_neighbors]:
+            chosen.add(idx[int(j)])
+    return sorted(chosen)

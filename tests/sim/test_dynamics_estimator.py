@@ -1,0 +1,111 @@
+"""Flight model, battery and estimator noise (pure, no sockets)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from n3dr.sim.dynamics import Battery, BatteryParams, Obstacle, Vehicle, VehicleParams, _poly7_coeffs, _poly_eval
+from n3dr.sim.estimator import Estimator, EstimatorParams
+
+
+def test_poly7_boundary_conditions():
+    c = _poly7_coeffs(0.2, 0.5, -1.0, 1.7, 2.0)
+    p0, v0, a0 = _poly_eval(c, 0.0)
+    p1, v1, a1 = _poly_eval(c, 2.0)
+    assert (p0, v0, a0) == pytest.approx((0.2, 0.5, -1.0), abs=1e-12)
+    assert (p1, v1, a1) == pytest.approx((1.7, 0.0, 0.0), abs=1e-9)
+
+
+def _fly(veh: Vehicle, t0: float, duration_s: float, dt: float = 0.01) -> float:
+    t = t0
+    for _ in range(int(round(duration_s / dt))):
+        t += dt
+        veh.step(t, dt)
+    return t
+
+
+def test_takeoff_goto_yaw_and_limits():
+    veh = Vehicle(VehicleParams(hover_drift_std_m=0.0), np.random.default_rng(0), np.array([0.0, 0.0, 0.0]))
+    veh.plan(0.0, np.array([0.0, 0.0, 0.5]), None, 2.0, "takeoff")
+    t = _fly(veh, 0.0, 1.0)
+    assert 0.15 < veh.pos_m[2] < 0.35  # half-way in time ≈ half-way in height (symmetric profile)
+    t = _fly(veh, t, 1.5)
+    assert veh.pos_m[2] == pytest.approx(0.5, abs=0.005)
+    veh.plan(t, np.array([1.0, 0.0, 0.5]), 3.0, 1.0, "goto")  # yaw 3 rad: shortest way round
+    vmax = 0.0
+    for _ in range(150):
+        t += 0.01
+        veh.step(t, 0.01)
+        vmax = max(vmax, float(np.linalg.norm(veh.vel_mps)))
+    assert np.linalg.norm(veh.pos_m - [1.0, 0.0, 0.5]) < 0.01
+    assert veh.yaw_rad == pytest.approx(3.0, abs=0.02)
+    # a 7th-order rest-to-rest move peaks at 35/16 x the mean speed (1 m/s): 2.19 m/s > the 2 m/s limit
+    assert vmax <= 2.0 + 1e-6
+    veh.plan(t, np.array([1.0, 0.0, 0.0]), None, 2.0, "land")
+    _fly(veh, t, 2.5)
+    assert not veh.motors_on and veh.pos_m[2] == 0.0 and not veh.crashed
+
+
+def test_crash_into_object_and_free_fall():
+    ob = Obstacle(np.array([-0.27, -0.1, 0.9]), np.array([0.27, 0.1, 1.1]))
+    veh = Vehicle(VehicleParams(hover_drift_std_m=0.0), np.random.default_rng(0), np.array([-1.0, 0.0, 0.0]), obstacles=[ob])
+    veh.plan(0.0, np.array([-1.0, 0.0, 1.0]), None, 2.0, "takeoff")
+    t = _fly(veh, 0.0, 2.5)
+    veh.plan(t, np.array([0.0, 0.0, 1.0]), None, 2.0, "goto")  # straight through the object
+    _fly(veh, t, 2.5)
+    assert veh.crashed and veh.tumbled and "object" in veh.crash_reason
+    assert not veh.motors_on and veh.pos_m[2] == 0.0  # fell to the floor
+    veh2 = Vehicle(VehicleParams(hover_drift_std_m=0.0), np.random.default_rng(0), np.array([0.0, 0.0, 0.0]))
+    veh2.plan(0.0, np.array([0.0, 0.0, 1.0]), None, 1.5, "takeoff")
+    t = _fly(veh2, 0.0, 2.0)
+    veh2.stop_motors()  # motors cut at 1 m: hits the floor at 4.4 m/s
+    _fly(veh2, t, 1.0)
+    assert veh2.crashed and "floor" in veh2.crash_reason
+
+
+def test_battery_seven_minutes_and_pm_state():
+    bat = Battery(BatteryParams())
+    t, dt, t_low = 0.0, 0.1, None
+    while t < 600:
+        bat.step(dt, True, 3.2, 3.0)
+        t += dt
+        if t_low is None and bat.vbat(True) < 3.2:
+            t_low = t
+        if bat.state == 3:
+            break
+    # about 7 minutes of hover from full (issue): the loaded voltage reaches pm.lowVoltage at 6-8 min
+    assert 360 <= t_low <= 480
+    assert bat.state == 3 and t == pytest.approx(t_low + 5.0, abs=0.2)  # lowPower after 5 s below
+    assert Battery(BatteryParams()).level_pct(False) == 100
+    assert bat.level_pct(True) <= 10
+
+
+@pytest.mark.parametrize("positioning,lo,hi", [("loco", 0.04, 0.11), ("optitrack", 0.0001, 0.0008)])
+def test_estimator_noise_levels(positioning, lo, hi):
+    errs = []
+    for seed in range(4):  # 4 x 200 s: enough bias decorrelation (tau 20 s) for a stable std
+        est = Estimator(EstimatorParams(positioning, outlier_rate_hz=0.0), np.random.default_rng(seed))
+        truth = np.array([0.5, -0.5, 1.0])
+        for k in range(20000):
+            p, _ = est.update(0.01, truth, 0.0)
+            if k % 10 == 0:
+                errs.append(p - truth)
+    std = np.std(np.array(errs), axis=0)
+    # issue: loco 5-10 cm std (biased, drifting), optitrack sub-millimetre
+    assert np.all((std > lo) & (std < hi)), std
+
+
+def test_estimator_reset_variance_converges():
+    est = Estimator(EstimatorParams("loco"), np.random.default_rng(0))
+    for _ in range(200):
+        est.update(0.01, np.zeros(3), 0.0)
+    est.reset()
+    assert est.var_p == 1.0
+    vs = [est.update(0.01, np.zeros(3), 0.0) and est.var_p for _ in range(300)]
+    assert vs[-1] - est.nominal_var_m2() < 1e-4
+    # cflib's reset_estimator waits for max-min < 0.001 over 10 samples at 2 Hz: satisfied within ~2 s
+    assert max(vs[100:]) - min(vs[100:]) < 0.02
+    assert math.isfinite(vs[-1])
