@@ -123,7 +123,8 @@ class HashEncoding(nn.Module):
         x = x.float()
         idx, w = self.corner_indices_and_weights(x)
         table_c = torch.view_as_complex(self.table)  # (L T,) complex64: one 8-byte element per vertex
-        g = torch.view_as_real(table_c[idx.reshape(-1)].reshape(idx.shape))  # (N, L, 8, 2)
+        # index_select's backward is index_add_ (fast); advanced indexing would use index_put_
+        g = torch.view_as_real(table_c.index_select(0, idx.reshape(-1)).reshape(idx.shape))  # (N, L, 8, 2)
         feats = (g * w[..., None]).sum(dim=2) * self.level_weights[None, :, None]  # (N, L, 2)
         return feats.reshape(x.shape[0], 2 * self.n_levels)
 
