@@ -292,7 +292,10 @@ def tall_mesh(height_m: float = 0.9, seed: int = 0, n_u: int = 96, n_v: int = 12
 # ----------------------------------------------------------------------------- scene assembly
 
 
-def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
+@functools.lru_cache(maxsize=4)
+def _room_parts(seed: int, tex_px: int) -> tuple[TexturedMesh, ...]:
+    """Floor and four walls (cached: every scene of a seed shares the room)."""
+    rng = np.random.default_rng([seed, 1])
     parts = []
     h, r = ROOM_HEIGHT_M, ROOM_HALF_M
     fv, ft = box_mesh(np.array([-r, -r, -0.01]), np.array([r, r, 0.0]))
@@ -313,7 +316,7 @@ def _room_parts(rng: np.random.Generator, tex_px: int) -> list[TexturedMesh]:
         tex = speckle_texture(tex_px, rng, base_rgb=tuple(0.8 * b for b in bases[k]), contrast=0.4, octaves_px=(8, 20, 60, 150),
                               dots=tex_px // 4, dot_radius_px=(5, 14))
         parts.append(TexturedMesh(f"wall{k}", v, t, box_uvs(v, t, 2 * r), tex))
-    return parts
+    return tuple(parts)
 
 
 def _pedestal(top_z_m: float, half_xy_m: tuple[float, float], rng: np.random.Generator) -> TexturedMesh:
@@ -392,12 +395,15 @@ def scene_names() -> tuple[str, ...]:
 
 
 @functools.lru_cache(maxsize=8)
-def load_scene(name: str = "printed", seed: int = 0, texture_px: int = 2048) -> Scene:
-    """Build (and cache) a scene by name or mesh path. Raises :class:`SimError` on a bad name/file."""
+def load_scene(name: str = "printed", seed: int = 0, texture_px: int = 1024) -> Scene:
+    """Build (and cache) a scene by name or mesh path. Raises :class:`SimError` on a bad name/file.
+
+    ``texture_px``: size of the room's textures (6 m across: 6 mm texels at 1024).
+    """
     import cv2
 
-    rng = np.random.default_rng(seed)
-    parts = _room_parts(rng, texture_px)
+    rng = np.random.default_rng([seed, 2])
+    parts = list(_room_parts(seed, texture_px))
     if name == "printed":
         v, t = printed_block_mesh()
         v, base = _place_object(v)

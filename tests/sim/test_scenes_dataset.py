@@ -106,7 +106,7 @@ def test_render_orbit_capture_session(tmp_path):
         assert np.linalg.norm(p[:2] - center[:2]) == pytest.approx(1.0)
         assert p[2] == pytest.approx(1.0 + 0.1 * r.uav)
         ang = math.atan2(p[1] - center[1], p[0] - center[0]) % (2 * math.pi)
-        assert r.section == int(ang // (math.pi / 2))
+        assert r.section == int(ang // (math.pi / 2)) % 4
         # yaw locked on the centre: it projects on the image's centre column
         (u, v), = project_points(np.array(K.K), T, center[None])[0]
         assert u == pytest.approx(K.cx, abs=0.5)
