@@ -59,6 +59,7 @@ def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 def run(args: argparse.Namespace, config: Any) -> int:
     import asyncio
+    import contextlib
     import signal
     import sys
 
@@ -70,8 +71,10 @@ def run(args: argparse.Namespace, config: Any) -> int:
     sim = config.sim
     crtp = [0] * args.uavs if args.crtp_base_port == 0 else [sim.crtp_base_port + i for i in range(args.uavs)]
     cpx = [0] * args.uavs if args.cpx_base_port == 0 else [sim.cpx_base_port + i for i in range(args.uavs)]
+    uavs = config.mission.uavs
+    starts = [u.start_position_m for u in uavs[: args.uavs]] if len(uavs) >= args.uavs else None
     lab = VirtualLab(sim, n_uavs=args.uavs, positioning=config.mission.positioning, camera=config.mission.camera,
-                     crtp_ports=crtp, cpx_ports=cpx)
+                     crtp_ports=crtp, cpx_ports=cpx, start_positions_m=starts)
 
     async def main() -> None:
         stop = asyncio.Event()
@@ -80,10 +83,8 @@ def run(args: argparse.Namespace, config: Any) -> int:
             loop.add_signal_handler(s, stop.set)
         async with lab:
             print(lab.ready_line(), flush=True)
-            try:
+            with contextlib.suppress(asyncio.TimeoutError):
                 await asyncio.wait_for(stop.wait(), timeout=args.duration_s)
-            except asyncio.TimeoutError:
-                pass
             t_sim = lab.sim_time_s()
         print(f"virtual lab stopped after {t_sim:.1f} s of simulation", file=sys.stderr)
 

@@ -60,6 +60,7 @@ def ssim(pred: np.ndarray, target: np.ndarray, data_range: float = 1.0) -> float
 
 
 _LPIPS_CACHE: dict[str, object] = {}
+LPIPS_MIN_SIDE_PX = 64  # AlexNet's two stride-2 pools after a stride-4 conv need this much image
 
 
 def lpips(pred: np.ndarray, target: np.ndarray, net: str = "alex") -> float:
@@ -68,6 +69,8 @@ def lpips(pred: np.ndarray, target: np.ndarray, net: str = "alex") -> float:
 
     from n3dr.evaluate.lpips import LPIPS
 
+    if min(np.shape(pred)[:2]) < LPIPS_MIN_SIDE_PX:
+        raise ValueError(f"lpips: images must be at least {LPIPS_MIN_SIDE_PX} px on each side, got {np.shape(pred)[:2]}")
     if net not in _LPIPS_CACHE:
         _LPIPS_CACHE[net] = LPIPS(net).eval()
     model = _LPIPS_CACHE[net]
@@ -79,9 +82,12 @@ def lpips(pred: np.ndarray, target: np.ndarray, net: str = "alex") -> float:
 
 def image_metrics(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None,
                   lpips_net: str | None = "alex") -> dict[str, float]:
-    """PSNR, SSIM, LPIPS (and PSNR over ``mask`` pixels when given) of one image pair."""
+    """PSNR, SSIM, LPIPS (and PSNR over ``mask`` pixels when given) of one image pair.
+
+    LPIPS is left out for images smaller than ``LPIPS_MIN_SIDE_PX``.
+    """
     out = {"psnr": psnr(pred, target), "ssim": ssim(pred, target)}
-    if lpips_net:
+    if lpips_net and min(np.shape(pred)[:2]) >= LPIPS_MIN_SIDE_PX:
         out[f"lpips_{lpips_net}"] = lpips(pred, target, lpips_net)
     if mask is not None:
         out["psnr_object"] = psnr(pred, target, mask)

@@ -53,8 +53,8 @@ class SfmConfig(Section):
         2.0, ge=0.0, description="Images whose grey-level standard deviation is below this are skipped as blank."
     )
     black_mean_max: float = Field(6.0, ge=0.0, description="Images whose mean grey level is below this are skipped as black.")
-    match_neighbors: int = Field(8, ge=1, description="Nearest images by UAV position matched against each new image.")
-    match_recent: int = Field(4, ge=0, description="Most recent images also matched against each new image.")
+    match_neighbors: int = Field(6, ge=1, description="Nearest images by UAV position matched against each new image.")
+    match_recent: int = Field(3, ge=0, description="Most recent images also matched against each new image.")
     match_recent_no_prior: int = Field(
         10, ge=1, description="Without a position prior: most recent images matched against a new image."
     )
@@ -80,6 +80,9 @@ class SfmConfig(Section):
         40, ge=0, description="Up to this model size global BA runs as soon as the model has grown enough; beyond, after a merge."
     )
     idle_merge_s: float = Field(5.0, gt=0.0, description="Merge when no image has arrived for this long.")
+    min_merge_images: int = Field(
+        8, ge=1, description="A section change with fewer new images than this waits for the next trigger (two UAVs change section together)."
+    )
     merge_every_images: int = Field(
         45, ge=2, description="Replays without sections (image folders): a section every this many images (paper: ~45)."
     )
@@ -89,7 +92,8 @@ class SfmConfig(Section):
     use_pose_priors: bool = Field(True, description="Use UAV positions as pose priors (metric, world-frame model).")
     prior_std_m: float = Field(0.1, gt=0.0, description="Standard deviation of the position priors, metres.")
     break_min_registered_ratio: float = Field(
-        0.5, ge=0.0, le=1.0, description="The model counts as broken when fewer of the ingested images are registered."
+        0.34, ge=0.0, le=1.0,
+        description="The model counts as broken when fewer of the ingested images are registered (two UAVs starting apart register ~half early on).",
     )
     break_max_prior_error_m: float = Field(
         0.5, gt=0.0, description="The model counts as broken when the median camera-to-prior distance exceeds this."

@@ -100,6 +100,9 @@ class _Pending:
     frame: Frame
     t_in: float
     done: asyncio.Future[None]
+    checked: asyncio.Future[None]
+    """Set once the frame passed the duplicate check (done in submission order)."""
+    previous: asyncio.Future[None] | None
 
 
 class SfmPipeline:
@@ -114,6 +117,7 @@ class SfmPipeline:
         merges_dir: str | Path,
         journal: Any | None = None,
         rel_root: str | Path | None = None,
+        expect_priors: bool = True,
     ) -> None:
         """``journal``: anything with ``journal_event(event, **fields)`` (a :class:`Session`);
         ``rel_root``: paths in journal records are written relative to it (the session folder)."""
@@ -122,6 +126,7 @@ class SfmPipeline:
         self.image_root = Path(image_root)
         self.merges_dir = Path(merges_dir)
         self.journal = journal
+        self.expect_priors = expect_priors
         self.rel_root = Path(rel_root).resolve() if rel_root is not None else None
         self.workers = ProcessPool(cfg.workers, initializer=worker_init, retries=cfg.job_retries, name="sfm-workers")
         self.owner = ProcessPool(
@@ -131,9 +136,10 @@ class SfmPipeline:
             retries=cfg.job_retries,
             name="sfm-owner",
         )
-        self.trigger = MergeTrigger(cfg.idle_merge_s)
+        self.trigger = MergeTrigger(cfg.idle_merge_s, cfg.min_merge_images)
         self.skipped: list[dict[str, Any]] = []
         self.merges: list[MergeOutcome] = []
+        self.errors: list[str] = []
         self.registered: set[str] = set()
         self._settings = FeatureSettings(
             preprocess=cfg.preprocess.model_dump(mode="json"),
@@ -148,6 +154,7 @@ class SfmPipeline:
         self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers)
         self._keys: set[str] = set()
         self._digests: dict[str, str] = {}
+        self._last_checked: asyncio.Future[None] | None = None
         self._ingested: list[tuple[str, str, CameraSpec]] = []
         self._ingested_priors: list[tuple[float, float, float] | None] = []
         self._since_merge: list[_Pending] = []
@@ -155,6 +162,7 @@ class SfmPipeline:
         self._register_wake = asyncio.Event()
         self._slots = asyncio.Semaphore(cfg.max_pending_frames)
         self._merge_lock = asyncio.Lock()
+        self._merge_requests: asyncio.Queue[tuple[str, list[_Pending], asyncio.Future[MergeOutcome | None]]] = asyncio.Queue()
         self._merge_queue: asyncio.Queue[MergeOutcome] = asyncio.Queue(maxsize=1024)
         self._tasks: set[asyncio.Task[Any]] = set()
         self._bg: list[asyncio.Task[Any]] = []
@@ -174,6 +182,7 @@ class SfmPipeline:
         self._bg = [
             asyncio.create_task(self._register_loop(), name="sfm-register"),
             asyncio.create_task(self._idle_loop(), name="sfm-idle"),
+            asyncio.create_task(self._merge_loop(), name="sfm-merge"),
         ]
         return self
 
@@ -209,7 +218,7 @@ class SfmPipeline:
         if prior is not None and not (len(prior) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in prior)):
             self._skip(frame.key, f"non-finite position prior {list(prior)}; image used without it", what="prior")
             prior = None
-        elif prior is None and self.cfg.use_pose_priors and frame.camera is not None:
+        elif prior is None and self.cfg.use_pose_priors and self.expect_priors:
             self._skip(frame.key, "no position prior; image used without it", what="prior")
         frame = Frame(frame.key, frame.path, frame.uav, frame.section, frame.camera,
                       tuple(float(v) for v in prior) if prior is not None else None)  # type: ignore[arg-type]
@@ -217,7 +226,9 @@ class SfmPipeline:
             self._schedule_merge("section")
         await self._slots.acquire()
         self.trigger.count()
-        p = _Pending(frame, now, asyncio.get_running_loop().create_future())
+        loop = asyncio.get_running_loop()
+        p = _Pending(frame, now, loop.create_future(), loop.create_future(), self._last_checked)
+        self._last_checked = p.checked
         self._since_merge.append(p)
         self._spawn(self._process(p))
 
@@ -226,12 +237,17 @@ class SfmPipeline:
         return await asyncio.wait_for(self._merge_queue.get(), timeout_s)
 
     async def merge_now(self, trigger: str = "manual") -> MergeOutcome | None:
-        """Merge whatever arrived since the last merge and return the outcome (None if nothing)."""
-        return await self._merge(trigger)
+        """Merge whatever arrived since the last merge (after any merge already due); None if nothing."""
+        fut = self._schedule_merge(trigger)
+        if fut is None:
+            await self._merges_idle()
+            return None
+        return await fut
 
     async def finish(self, out_dir: str | Path) -> MergeReport:
         """End of capture: merge the rest, then the final model (global refinement) to ``out_dir``."""
-        await self._merge("final")
+        await self.merge_now("final")
+        await self._merges_idle()
         rep: MergeReport = await self.owner.run(call_owner, "finalize", str(out_dir))
         for name in await self.owner.run(call_owner, "unregistered"):
             if not any(s["file"] == name for s in self.skipped):
@@ -243,8 +259,17 @@ class SfmPipeline:
     def _spawn(self, coro: Any) -> asyncio.Task[Any]:
         t = asyncio.create_task(coro)
         self._tasks.add(t)
-        t.add_done_callback(self._tasks.discard)
+        t.add_done_callback(self._task_done)
         return t
+
+    def _task_done(self, t: asyncio.Task[Any]) -> None:
+        self._tasks.discard(t)
+        if not t.cancelled() and t.exception() is not None:
+            e = t.exception()
+            log.error("sfm: background task failed: %s", e, exc_info=e)
+            self.errors.append(f"{type(e).__name__}: {e}")
+            if self.journal is not None:
+                self.journal.journal_event("sfm_error", error=f"{type(e).__name__}: {e}")
 
     def _skip(self, key: str, reason: str, *, what: str = "image") -> None:
         rec = {"file": key, "what": what, "reason": reason}
@@ -260,6 +285,8 @@ class SfmPipeline:
                 ExtractJob(fr.key, fr.path, str(self.work_dir / "features" / (fr.key + ".npz")), self._settings),
             )
             self.timings["extract_s"] += res.elapsed_s
+            if p.previous is not None:  # duplicates are judged in capture order
+                await p.previous
             if res.skip_reason:
                 self._skip(fr.key, res.skip_reason)
                 return
@@ -268,6 +295,7 @@ class SfmPipeline:
                 self._skip(fr.key, f"duplicate of {dup}")
                 return
             self._digests[res.digest] = fr.key
+            p.checked.set_result(None)
             spec = (
                 CameraSpec.from_intrinsics(fr.camera, self.cfg.camera_model)
                 if fr.camera is not None
@@ -307,6 +335,8 @@ class SfmPipeline:
             self._skip(fr.key, f"failed: {type(e).__name__}: {e}")
         finally:
             self._reg_waiters.pop(fr.key, None)
+            if not p.checked.done():
+                p.checked.set_result(None)
             if not p.done.done():
                 p.done.set_result(None)
             self._slots.release()
@@ -331,8 +361,6 @@ class SfmPipeline:
                 fut = self._reg_waiters.get(k)
                 if fut is not None and not fut.done():
                     fut.set_result(k in rep.registered)
-            for k in rep.given_up:
-                self._skip(k, f"not registered after {self.cfg.max_reg_trials} attempts", what="unregistered")
             if any(not f.done() for f in self._reg_waiters.values()):
                 self._register_wake.set()
 
@@ -340,24 +368,49 @@ class SfmPipeline:
         period = min(0.25, self.cfg.idle_merge_s / 4)
         while True:
             await asyncio.sleep(period)
-            if self.trigger.idle_due(time.monotonic()) and not self._merge_lock.locked():
+            if self.trigger.idle_due(time.monotonic()):
                 self._schedule_merge("idle")
 
-    def _schedule_merge(self, trigger: str) -> None:
+    def _schedule_merge(self, trigger: str) -> asyncio.Future[MergeOutcome | None] | None:
+        """Queue a merge of the frames received since the last one; merges run in order."""
         batch = self._take_batch()
-        if batch:
-            self._spawn(self._merge(trigger, batch))
+        if not batch:
+            return None
+        fut: asyncio.Future[MergeOutcome | None] = asyncio.get_running_loop().create_future()
+        self._merge_requests.put_nowait((trigger, batch, fut))
+        return fut
+
+    async def _merges_idle(self) -> None:
+        await self._merge_requests.join()
+
+    async def _merge_loop(self) -> None:
+        while True:
+            trigger, batch, fut = await self._merge_requests.get()
+            try:
+                m = await self._merge(trigger, batch)
+                if not fut.done():
+                    fut.set_result(m)
+            except asyncio.CancelledError:
+                if not fut.done():
+                    fut.cancel()
+                raise
+            except Exception as e:
+                log.exception("sfm: merge failed")
+                self.errors.append(f"merge: {type(e).__name__}: {e}")
+                if self.journal is not None:
+                    self.journal.journal_event("sfm_error", error=f"merge: {type(e).__name__}: {e}")
+                if not fut.done():
+                    fut.set_exception(e)
+                    fut.exception()  # mark retrieved: the caller may not await it
+            finally:
+                self._merge_requests.task_done()
 
     def _take_batch(self) -> list[_Pending]:
         batch, self._since_merge = self._since_merge, []
         self.trigger.merged()
         return batch
 
-    async def _merge(self, trigger: str, batch: list[_Pending] | None = None) -> MergeOutcome | None:
-        if batch is None:
-            batch = self._take_batch()
-        if not batch:
-            return None
+    async def _merge(self, trigger: str, batch: list[_Pending]) -> MergeOutcome | None:
         t_last_in = max(p.t_in for p in batch)
         async with self._merge_lock:
             try:
@@ -412,6 +465,7 @@ def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: fl
             "merges": [asdict(m) for m in pipeline.merges],
             "skipped": pipeline.skipped,
             "timings_s": {**pipeline.timings, "wall_s": wall_s},
+            "errors": pipeline.errors,
             "worker_restarts": pipeline.workers.restarts,
             "owner_restarts": pipeline.owner.restarts,
         }

@@ -26,6 +26,8 @@ class ReplaySource:
     frames: list[Frame]
     image_root: Path
     problems: list[dict[str, Any]] = field(default_factory=list)
+    expect_priors: bool = True
+    """Frames should carry position priors (a session, or a folder with --priors)."""
 
 
 class JsonlJournal:
@@ -116,7 +118,7 @@ def frames_from_folder(
         key = p.relative_to(images_dir).as_posix()
         prior = priors.get(key, priors.get(p.name)) if priors else None
         frames.append(Frame(key, str(p), 0, i // merge_every, K, prior))
-    return ReplaySource(frames, images_dir)
+    return ReplaySource(frames, images_dir, expect_priors=priors_csv is not None)
 
 
 def frames_from_session(session: Session) -> ReplaySource:
@@ -156,7 +158,7 @@ async def replay(
     t0 = time.perf_counter()
     pipe = SfmPipeline(
         cfg, work_dir=out_dir / "work", image_root=source.image_root, merges_dir=out_dir / "merges",
-        journal=journal, rel_root=out_dir,
+        journal=journal, rel_root=out_dir, expect_priors=source.expect_priors,
     )
     for p in source.problems:
         pipe.skipped.append(p)

@@ -17,6 +17,7 @@ Three groups of functions:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -48,10 +49,8 @@ from n3dr.nearrt.preprocess import apply_chain, image_quality_problem, to_gray
 
 log = logging.getLogger(__name__)
 
-try:  # keep COLMAP's glog chatter out of the terminal (progress bars own it)
+with contextlib.suppress(Exception):  # keep COLMAP's glog chatter out of the terminal
     pycolmap.logging.minloglevel = 2  # type: ignore[attr-defined]
-except Exception:  # pragma: no cover - older bindings
-    pass
 
 
 # ----------------------------------------------------------------------------- worker side
@@ -343,6 +342,7 @@ class LiveModel:
         self._cache: Any | None = None
         self._cache_dirty = True
         self._global_num_reg = 0
+        self._resolved_at = 0
         self._merges = 0
         self._restore()
 
@@ -373,7 +373,7 @@ class LiveModel:
         if (live / "images.bin").exists():
             self.rec = pycolmap.Reconstruction(str(live))
         registered = set(self.rec.reg_image_ids()) if self.rec is not None else set()
-        for name, iid in self.id_of.items():
+        for iid in self.id_of.values():
             if iid not in registered and self.db.exists_keypoints(iid):
                 self.pending[iid] = 0
                 self.ready.add(iid)
@@ -492,9 +492,12 @@ class LiveModel:
         mapper.begin_reconstruction(rec)
         init = None
         pair = self._preferred_pair()
-        if pair is not None:
+        if pair is not None and all(self._cache.exists_image(i) for i in pair):
             mopts.init_min_tri_angle = float(self.cfg.init_min_tri_angle_deg)
-            rel = mapper.estimate_initial_two_view_geometry(mopts, pair[0], pair[1])
+            try:  # the two front images may not overlap (UAVs starting apart): fall back
+                rel = mapper.estimate_initial_two_view_geometry(mopts, pair[0], pair[1])
+            except (IndexError, KeyError, ValueError, RuntimeError):
+                rel = None
             if rel is not None:
                 init = (pair, rel)
         if init is None:
@@ -641,21 +644,26 @@ class LiveModel:
         return "priors", float(np.median(np.linalg.norm(centres - locs_a, axis=1)))
 
     def _broken(self, prior_err: float | None) -> str | None:
-        n_in = len(self.id_of) - len(self._skipped_like())
+        """Why the live model counts as broken (so a from-scratch solve may help), or None.
+
+        A re-solve is only tried again once the database has grown by half since the last
+        one: images that a full solve could not register either are not a reason to loop.
+        """
+        n_in = len(self.id_of)
+        if n_in < 1.5 * max(self._resolved_at, 1) and self._resolved_at > 0:
+            return None
         if n_in >= 12 and self._num_reg() < self.cfg.break_min_registered_ratio * n_in:
             return f"only {self._num_reg()} of {n_in} images registered"
         if prior_err is not None and prior_err > self.cfg.break_max_prior_error_m:
             return f"median camera-to-prior distance {prior_err:.2f} m"
         return None
 
-    def _skipped_like(self) -> set[int]:
-        return set()
-
     def resolve_from_scratch(self) -> float:
         """Replace the live model by a from-scratch incremental mapping of the whole database."""
         out = self.work_dir / "scratch"
         shutil.rmtree(out, ignore_errors=True)
         refine = (not self._known_intrinsics) or self.cfg.refine_known_intrinsics
+        self._resolved_at = len(self.id_of)
         rec, dt = solve_from_scratch(
             self.db_path, self.image_root, out, self.cfg, refine_intrinsics=refine, use_priors=bool(self.prior_of)
         )
@@ -670,6 +678,9 @@ class LiveModel:
         """Align, check, (re-solve if broken), and write ``out_dir`` for this merge."""
         t0 = time.perf_counter()
         self._merges += 1
+        for i in self.given_up:  # the model has grown since: give them another chance
+            self.pending[i] = 0
+        self.given_up.clear()
         frame, err = self._align()
         reason = self._broken(err) if self.rec is not None else (
             f"no model after {len(self.id_of)} images" if len(self.id_of) >= 12 else None

@@ -17,6 +17,8 @@ class MergeTrigger:
     """
 
     idle_merge_s: float
+    min_images: int = 1
+    """A section change with fewer pending images is not a merge (it waits for the next)."""
     _section_of: dict[int, int | None] = field(default_factory=dict)
     _last_arrival_s: float | None = None
     pending: int = 0
@@ -25,7 +27,7 @@ class MergeTrigger:
     def on_frame(self, uav: int, section: int | None, now_s: float) -> str | None:
         """Call for each new frame *before* counting it; returns ``"section"`` when a merge is due."""
         reason = None
-        if uav in self._section_of and section != self._section_of[uav] and self.pending > 0:
+        if uav in self._section_of and section != self._section_of[uav] and self.pending >= max(self.min_images, 1):
             reason = "section"
         self._section_of[uav] = section
         self._last_arrival_s = now_s

@@ -33,13 +33,13 @@ def level_resolutions(n_levels: int, base_res: int, max_res: int) -> list[int]:
 
 
 def coarse_to_fine_weights(n_levels: int, progress_levels: float) -> Tensor:
-    """BARF-style level weights (L,): level ``l`` ramps 0→1 as ``progress_levels`` goes l-1→l.
+    """BARF-style level weights (L,): level ``l`` ramps 0→1 as ``progress_levels`` goes l→l+1.
 
-    ``w_l = (1 - cos(pi * clamp(progress_levels - l + 1, 0, 1))) / 2`` (BARF eq. 14, on hash
-    levels); level 0 is fully on once ``progress_levels >= 1``. Pass ``n_levels`` to unlock all.
+    ``w_l = (1 - cos(pi * clamp(progress_levels - l, 0, 1))) / 2`` (BARF eq. 14, on hash
+    levels): ``progress_levels = k`` means the k coarsest levels are fully on.
     """
     lv = torch.arange(n_levels, dtype=torch.float32)
-    a = (progress_levels - lv + 1.0).clamp(0.0, 1.0)
+    a = (progress_levels - lv).clamp(0.0, 1.0)
     return (1.0 - torch.cos(math.pi * a)) / 2.0
 
 

@@ -74,7 +74,7 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
         n = tr.data.n
         views = sorted({int(round(k)) for k in np.linspace(0, n - 1, min(cfg.point_cloud_views, n))})
         cam_opt = tr.model.camera_opt if tr.model.camera_opt.mode != "off" else None
-        P, C, O = E.depth_point_cloud(tr.model, tr.data.rays, tr.data.hw, views, cam_opt)
-        metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(O), run_dir)
+        P, C, eyes = E.depth_point_cloud(tr.model, tr.data.rays, tr.data.hw, views, cam_opt)
+        metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(eyes), run_dir)
     E.write_json(run_dir / "metrics.json", metrics)
     return metrics

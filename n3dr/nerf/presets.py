@@ -115,7 +115,7 @@ TEST = NerfParams(
     rays_per_batch=512, max_iters=300, max_minutes=2.0,
     lr_decay_progress=3.0, camera_lr_decay_progress=1.0,
     eval_chunk=1 << 12, checkpoint_every_iters=100, test_pose_refine_iters=20,
-    max_width_px=256, distortion_weight=0.0,
+    max_width_px=256, distortion_weight=0.0, lr=3e-2,
 )
 
 PRESETS: dict[str, NerfParams] = {"gpu": GPU, "cpu": CPU, "test": TEST}

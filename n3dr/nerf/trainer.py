@@ -268,8 +268,8 @@ class Trainer:
         self.step += 1
         if self.model.occupancy is not None and self.step >= p.occ_warmup_iters and self.step % p.occ_update_every == 0:
             self.model.update_occupancy(self.dev_gen)
-        mse = float(terms["rgb"])
-        return {"loss": float(loss), "psnr": psnr_from_mse(mse), "samples": out.n_samples}
+        mse = float(terms["rgb"].detach())
+        return {"loss": float(loss.detach()), "psnr": psnr_from_mse(mse), "samples": out.n_samples}
 
     def train(self) -> dict:
         """Train until the iteration or time budget is spent; returns a summary dict."""

@@ -43,12 +43,8 @@ class Renderer:
         self.intrinsics = intrinsics
         self.nthreads = int(nthreads)
         self._rc = o3d.t.geometry.RaycastingScene(nthreads=self.nthreads)
-        # Everything is packed into flat arrays indexed by a global triangle id, so that one
-        # gather per quantity shades the whole image (no per-part masks on the hot path).
-        tri_off, tex_off, tex_w, tex_h = [], [], [], []
-        uvs, shades, texels, vcols, is_obj = [], [], [], [], []
-        n_tri = n_tex = 0
-        self._vc_parts: list[tuple[int, np.ndarray]] = []
+        # Per part: texture, per-corner UVs, per-triangle Lambert shade, optional vertex colours.
+        self._part_data: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None, bool]] = []
         for k, p in enumerate(scene.parts):
             m = o3d.t.geometry.TriangleMesh()
             m.vertex.positions = o3d.core.Tensor(p.vertices.astype(np.float32))
@@ -59,28 +55,9 @@ class Renderer:
             V = p.vertices[p.triangles]
             nrm = np.cross(V[:, 1] - V[:, 0], V[:, 2] - V[:, 0])
             nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
-            shades.append((_AMBIENT + (1 - _AMBIENT) * np.abs(nrm @ _LIGHT_DIR)).astype(np.float32))
-            uvs.append(p.uvs.astype(np.float32))
-            tri_off.append(n_tri)
-            n_tri += len(p.triangles)
-            h, w = p.texture.shape[:2]
-            texels.append(p.texture.reshape(-1, 3))
-            tex_off.append(n_tex)
-            tex_w.append(w)
-            tex_h.append(h)
-            n_tex += h * w
-            is_obj.append(p.is_object)
-            if p.vertex_colors is not None:
-                self._vc_parts.append((k, (p.vertex_colors[p.triangles] * 255.0).astype(np.float32)))
-        self._tri_off = np.array(tri_off + [n_tri], np.int64)
-        self._tri_part = np.repeat(np.arange(len(scene.parts)), np.diff(self._tri_off))
-        self._uv = np.concatenate(uvs)  # (F, 3, 2)
-        self._shade = np.concatenate(shades)  # (F,)
-        self._texels = np.concatenate(texels)  # (T, 3) uint8
-        self._tri_tex_off = np.array(tex_off, np.int64)[self._tri_part]
-        self._tri_tex_w = np.array(tex_w, np.float32)[self._tri_part]
-        self._tri_tex_h = np.array(tex_h, np.float32)[self._tri_part]
-        self._tri_is_obj = np.array(is_obj, bool)[self._tri_part]
+            shade = (_AMBIENT + (1 - _AMBIENT) * np.abs(nrm @ _LIGHT_DIR)).astype(np.float32)
+            vc = (p.vertex_colors[p.triangles] * 255.0).astype(np.float32) if p.vertex_colors is not None else None
+            self._part_data.append((p.texture, p.uvs.astype(np.float32), shade, vc, p.is_object))
         K = intrinsics
         u, v = np.meshgrid(np.arange(K.width) + 0.5, np.arange(K.height) + 0.5)
         d = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1).reshape(-1, 3)
@@ -99,29 +76,31 @@ class Renderer:
         ans = self._rc.cast_rays(o3d.core.Tensor.from_numpy(rays), nthreads=self.nthreads)
         depth = ans["t_hit"].numpy()
         gid = ans["geometry_ids"].numpy()
-        hit = np.nonzero(gid < len(self.scene.parts))[0]
+        pid = ans["primitive_ids"].numpy()
+        bary = ans["primitive_uvs"].numpy()
         n = rays.shape[0]
-        tri = self._tri_off[gid[hit]] + ans["primitive_ids"].numpy()[hit]
-        bary = ans["primitive_uvs"].numpy()[hit]
-        b1, b2 = bary[:, 0:1], bary[:, 1:2]
-        uvp = self._uv[tri]  # (h, 3, 2)
-        uv = uvp[:, 0] + b1 * (uvp[:, 1] - uvp[:, 0]) + b2 * (uvp[:, 2] - uvp[:, 0])
-        w, h = self._tri_tex_w[tri], self._tri_tex_h[tri]
-        x = np.floor(uv[:, 0] * w)
-        y = np.floor((1.0 - uv[:, 1]) * h)
-        x = np.mod(x, w).astype(np.int64)
-        y = np.mod(y, h).astype(np.int64)
-        col = self._texels[self._tri_tex_off[tri] + y * w.astype(np.int64) + x].astype(np.float32)
-        for k, vc in self._vc_parts:
-            sel = np.nonzero(gid[hit] == k)[0]
-            local = tri[sel] - self._tri_off[k]
-            c = vc[local]
-            bb1, bb2 = b1[sel], b2[sel]
-            col[sel] = c[:, 0] + bb1 * (c[:, 1] - c[:, 0]) + bb2 * (c[:, 2] - c[:, 0])
         rgb = np.zeros((n, 3), np.float32)
-        rgb[hit] = col * self._shade[tri, None]
         obj = np.zeros(n, bool)
-        obj[hit] = self._tri_is_obj[tri]
+        # one pass per scene part (a handful): gather its triangles' UVs, look up texels, shade
+        for k, (tex, uvs, shade, vc, is_obj) in enumerate(self._part_data):
+            sel = np.flatnonzero(gid == k)
+            if sel.size == 0:
+                continue
+            prim = pid[sel]
+            b1, b2 = bary[sel, 0:1], bary[sel, 1:2]
+            if vc is not None:
+                c = vc[prim]
+                col = c[:, 0] + b1 * (c[:, 1] - c[:, 0]) + b2 * (c[:, 2] - c[:, 0])
+            else:
+                uvp = uvs[prim]
+                uv = uvp[:, 0] + b1 * (uvp[:, 1] - uvp[:, 0]) + b2 * (uvp[:, 2] - uvp[:, 0])
+                th, tw = tex.shape[:2]
+                x = np.floor(uv[:, 0] * tw).astype(np.int32) % tw
+                y = np.floor((1.0 - uv[:, 1]) * th).astype(np.int32) % th
+                col = tex[y, x]
+            rgb[sel] = col * shade[prim, None]
+            if is_obj:
+                obj[sel] = True
         H, W = K.height, K.width
         return RenderResult(rgb.reshape(H, W, 3), depth.reshape(H, W), obj.reshape(H, W))
 

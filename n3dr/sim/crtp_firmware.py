@@ -371,7 +371,7 @@ class SimFirmware:
                 return self._reply(5, 1, bytes([3, blk_id, EINVAL]))
             blk.period_s = period * 0.01
             blk.running = True
-            blk.next_s = self.t_s
+            blk.next_s = self.t_s + blk.period_s  # first packet one period after start, as the firmware timer
             return self._reply(5, 1, bytes([3, blk_id, 0]))
         if cmd == 4:  # stop
             if blk is None:
@@ -395,7 +395,7 @@ class SimFirmware:
     def _param_set(self, idx: int, raw: bytes) -> None:
         fmt = self._param_fmt(idx)
         val = struct.unpack(fmt, raw[: struct.calcsize(fmt)])[0]
-        name = "%s.%s" % self.param_toc[idx][1:]
+        name = "{}.{}".format(*self.param_toc[idx][1:])
         self.param_values[idx] = val
         if name == "kalman.resetEstimation" and val:
             self.est.reset()

@@ -103,7 +103,7 @@ def render_orbit_capture(out_dir: Path, *, scene: str = "printed", n_images: int
     from rich.progress import Progress
 
     from n3dr.config import N3drConfig
-    from n3dr.session import JsonlWriter, Session, atomic_write_json, FramePose
+    from n3dr.session import FramePose, JsonlWriter, Session, atomic_write_json
 
     if n_uavs not in (1, 2):
         raise SimError(f"n_uavs must be 1 or 2, not {n_uavs}")
@@ -271,15 +271,13 @@ def main(argv: list[str] | None = None) -> int:
     args = vars(ap.parse_args(argv))
     kind = args.pop("kind")
     out = args.pop("out_dir")
+    from n3dr.errors import N3drError
+
     try:
         path = render_orbit_capture(out, **args) if kind == "capture" else render_nerf_dataset(out, **args)
-    except (SimError, Exception) as e:  # noqa: BLE001 - one line for the user, never a traceback
-        from n3dr.errors import N3drError
-
-        if isinstance(e, N3drError):
-            print(f"error: {e.one_line()}", file=sys.stderr)
-            return 2
-        raise
+    except N3drError as e:  # one line for the user, never a traceback
+        print(f"error: {e.one_line()}", file=sys.stderr)
+        return 2
     print(json.dumps({"out_dir": str(path)}))
     return 0
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import json
 import math
 import threading
@@ -226,6 +227,7 @@ class VirtualLab:
         starts = start_positions_m or default_start_positions(n_uavs)
         if len(starts) != n_uavs:
             raise SimError(f"give one start position per UAV ({n_uavs})")
+        self.start_positions_m = [tuple(float(c) for c in s) for s in starts]
         self.scene = load_scene(self.sim.scene, self.sim.seed)
         self.intrinsics = self.camera.intrinsics()
         self.faults = FaultSchedule(self.sim.faults)
@@ -249,7 +251,7 @@ class VirtualLab:
                                              on_event=lambda e, f, i=i: self.event(e, uav=i, **f)))
         from n3dr.geometry import body_to_camera_mount
 
-        self.T_body_cam = body_to_camera_mount(self.sim.camera_pitch_down_rad)
+        self.T_body_cam = body_to_camera_mount(self.sim.camera_pitch_down_rad, np.array(self.sim.camera_offset_m))
         self._protocols: list[_CrtpProtocol] = []
         self._cameras: list[_Camera] = []
         self._tasks: list[asyncio.Task] = []
@@ -258,6 +260,9 @@ class VirtualLab:
         self._wall0 = 0.0
         self._sim_t = 0.0
         self._truth_writer = None
+        self.physics_steps = 0
+        self.physics_dropped_s = 0.0
+        """Simulation time skipped because the host could not keep up (see :meth:`achieved_rtf`)."""
         self.crtp_ports: list[int] = []
         self.cpx_ports: list[int] = []
         self.started = False
@@ -325,21 +330,25 @@ class VirtualLab:
             self._truth_writer = JsonlWriter(self.truth_dir / "frames.jsonl", fsync=False)
             self._events_writer = JsonlWriter(self.truth_dir / "events.jsonl", fsync=False)
         host = self.sim.host
+        what = ""
         try:
             for i in range(self.n):
+                what = f"UDP port {self.req_crtp_ports[i]} (UAV {i} radio)"
                 tr, proto = await loop.create_datagram_endpoint(lambda i=i: _CrtpProtocol(self, i),
                                                                 local_addr=(host, self.req_crtp_ports[i]))
                 self._protocols.append(proto)
                 self.crtp_ports.append(tr.get_extra_info("sockname")[1])
                 if self.with_cameras:
+                    what = f"TCP port {self.req_cpx_ports[i]} (UAV {i} camera)"
                     cam = _Camera(self, i)
                     cam.server = await asyncio.start_server(cam.on_client, host, self.req_cpx_ports[i], backlog=1)
                     self.cpx_ports.append(cam.server.sockets[0].getsockname()[1])
                     self._cameras.append(cam)
         except OSError as e:
             await self.astop()
-            raise SimError(f"virtual lab cannot bind {host}: {e.strerror or e}",
-                           hint="choose other ports (--crtp-base-port/--cpx-base-port) or stop the other lab") from None
+            raise SimError(f"virtual lab cannot bind {host} {what}: {e.strerror or e}",
+                           hint="choose other ports (--crtp-base-port/--cpx-base-port, 0 = free ports) "
+                                "or stop the other lab") from None
         # build each camera's renderer (ray-casting BVH) before reporting ready
         await asyncio.gather(*(loop.run_in_executor(c.pool, c.warm_up) for c in self._cameras))
         self._wall0 = time.monotonic()
@@ -354,10 +363,8 @@ class VirtualLab:
         for t in self._tasks:
             t.cancel()
         for t in self._tasks:
-            try:
+            with contextlib.suppress(asyncio.CancelledError, Exception):  # shutting down
                 await t
-            except (asyncio.CancelledError, Exception):  # noqa: BLE001 - shutting down
-                pass
         self._tasks.clear()
         for p in self._protocols:
             if p.transport is not None:
@@ -405,7 +412,9 @@ class VirtualLab:
                         continue
                     for pkt in pkts:
                         self._protocols[i].send(pkt)
-            if steps == 50:  # far behind (CPU starved): drop the backlog rather than spiral
+            self.physics_steps += steps
+            if steps == 50 and now - t > dt:  # far behind (CPU starved): drop the backlog rather than spiral
+                self.physics_dropped_s += now - t
                 t = now
             await self.sleep_until_sim(t + dt)
 
@@ -494,14 +503,50 @@ class VirtualLab:
         return {"status": "ready", "uavs": self.n, "uris": self.uris, "cpx_host": self.sim.host,
                 "cpx_ports": self.cpx_ports, "scene": self.sim.scene, "positioning": self.positioning,
                 "truth_dir": str(self.truth_dir) if self.truth_dir else None,
+                "start_positions_m": [[round(float(c), 4) for c in s] for s in self.start_positions_m],
                 "real_time_factor": self.sim.real_time_factor}
 
     def ready_line(self) -> str:
         """The single line ``n3dr sim`` prints once everything listens (``ready`` + JSON)."""
         return "ready " + json.dumps(self.ready_info(), separators=(",", ":"))
 
+    def achieved_rtf(self, wall_s: float, steps_before: int = 0) -> float:
+        """Simulated seconds actually computed per wall second over the last ``wall_s``."""
+        return (self.physics_steps - steps_before) / self.sim.physics_rate_hz / max(wall_s, 1e-9)
+
     def link_stats(self) -> list[dict[str, int]]:
         return [{"rx": p.rx, "tx": p.tx} for p in self._protocols]
 
     def camera_stats(self) -> list[CameraStats]:
         return [c.stats for c in self._cameras]
+
+
+def spawn_lab(args: list[str] | tuple[str, ...] = (), *, timeout_s: float = 60.0):
+    """Start ``python -m n3dr sim ARGS`` as a child process and wait for its ``ready`` line.
+
+    Returns ``(subprocess.Popen, ready info dict)``. Stop it with ``proc.send_signal(SIGTERM)``
+    then ``proc.wait()``. Pass ``--crtp-base-port 0 --cpx-base-port 0`` for free ports.
+    Raises :class:`SimError` with the child's last stderr line if it exits or stays silent.
+    """
+    import os
+    import selectors
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "n3dr", "sim", *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    sel = selectors.DefaultSelector()
+    sel.register(proc.stdout, selectors.EVENT_READ)
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if not sel.select(max(0.0, t_end - time.monotonic())):
+            break
+        line = proc.stdout.readline()
+        if not line:
+            break
+        if line.startswith("ready "):
+            return proc, json.loads(line[len("ready "):])
+    if proc.poll() is None:
+        proc.kill()
+    err = (proc.stderr.read() if proc.stderr else "").strip().splitlines()
+    raise SimError("the virtual lab process did not become ready" + (f": {err[-1]}" if err else ""))

@@ -29,17 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
-from n3dr.errors import N3drError
+from n3dr.sim.errors import SimError
 
 SCENES_DIR = Path(__file__).resolve().parent / "scenes"
 OBJECT_CENTER_Z_M = 1.0
 ROOM_HALF_M = 3.0
 ROOM_HEIGHT_M = 3.5
 _BUILTIN = ("printed", "spot", "tall")
-
-
-class SimError(N3drError):
-    """The virtual lab cannot do what was asked (bad scene, port in use, bad fault spec...)."""
 
 
 @dataclass

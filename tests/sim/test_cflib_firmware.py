@@ -10,7 +10,6 @@ import time
 import numpy as np
 import pytest
 from cflib.crazyflie.log import LogConfig
-
 from sim_helpers import connected, wait_until
 
 REQUIRED_LOG = [f"stateEstimate.{n}" for n in ("x", "y", "z", "roll", "pitch", "yaw", "qx", "qy", "qz", "qw", "vx", "vy", "vz")] + [
@@ -153,6 +152,11 @@ def test_emergency_stop_watchdog_cuts_motors(make_lab, tmp_path):
         cf.high_level_commander.takeoff(0.5, 1.0)  # locked: refused
         time.sleep(0.2)
         assert not fw.veh.motors_on
+        # it fell 0.5 m (3.1 m/s at the floor > 1 m/s): a crash, reported through supervisor.info
+        assert wait_until(lambda: fw.veh.crashed, 3.0)
+        time.sleep(0.15)  # cflib caches the bitfield for 0.1 s
+        assert cf.supervisor.is_crashed and cf.supervisor.is_tumbled
+        assert lab.events_named("crash")[-1]["reason"].startswith("hit the floor")
 
 
 def test_two_uavs_through_swarm_and_close_stops_motors(make_lab, tmp_path):

@@ -7,7 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from n3dr.sim.dynamics import Battery, BatteryParams, Obstacle, Vehicle, VehicleParams, _poly7_coeffs, _poly_eval
+from n3dr.sim.dynamics import (
+    Battery,
+    BatteryParams,
+    Obstacle,
+    Vehicle,
+    VehicleParams,
+    _poly7_coeffs,
+    _poly_eval,
+)
 from n3dr.sim.estimator import Estimator, EstimatorParams
 
 
