@@ -102,6 +102,7 @@ class SimFirmware:
         self.estop_watchdog_last_s: float | None = None
         self.low_level_override = False
         self.log_blocks: dict[int, LogBlock] = {}
+        self.bad_packets = 0
         self.toc_item_requests = 0
         """How many TOC items were fetched (tests check that cflib's TOC cache avoids them)."""
         self._build_tocs()
@@ -277,8 +278,10 @@ class SimFirmware:
                   8: self._hl, 6: self._loc, 3: self._commander, 7: self._commander_generic,
                   9: self._supervisor}.get(port)
             return fn(ch, data) if fn is not None else []
-        except (struct.error, IndexError, KeyError, ValueError) as e:
-            self._event("bad_packet", port=port, channel=ch, error=str(e))
+        except (struct.error, IndexError, KeyError, ValueError, UnicodeDecodeError) as e:
+            self.bad_packets += 1
+            if self.bad_packets <= 20 or self.bad_packets % 1000 == 0:  # bounded: garbage must not flood the journal
+                self._event("bad_packet", port=port, channel=ch, error=str(e), count=self.bad_packets)
             return []
 
     @staticmethod

@@ -356,25 +356,31 @@ def _load_mesh_file(path: Path, rng: np.random.Generator) -> list[TexturedMesh]:
         raise SimError(f"scene mesh {path} is {diag:.3g} m across; expected an object 2 cm to 3 m in size (metres)")
     verts, _ = _place_object(verts)
     uvs_flat = np.asarray(m.triangle_uvs, np.float32)
-    textures = [np.asarray(t) for t in m.textures if np.asarray(t).size > 0]
+    all_tex = [np.asarray(t) for t in m.textures]  # indexed by triangle_material_ids; may hold empty images
     has_uv = uvs_flat.shape[0] == 3 * len(tris)
-    if path.suffix.lower() == ".obj" and not textures:
+    mids = np.asarray(m.triangle_material_ids, np.int64) if len(m.triangle_material_ids) == len(tris) else np.zeros(len(tris), np.int64)
+    if path.suffix.lower() == ".obj" and not any(t.ndim >= 2 for t in all_tex):
         cand = sorted(path.parent.glob(path.stem + "*.png")) + sorted(path.parent.glob("*texture*.png"))
-        if cand:
-            img = cv2.imread(str(cand[0]), cv2.IMREAD_COLOR)
-            if img is not None:
-                textures = [cv2.cvtColor(img, cv2.COLOR_BGR2RGB)]
-    if has_uv and textures:
-        tex = textures[0]
-        if tex.ndim == 2:
-            tex = np.repeat(tex[..., None], 3, 2)
-        tex = tex[..., :3].astype(np.uint8)
+        img = cv2.imread(str(cand[0]), cv2.IMREAD_COLOR) if cand else None
+        if img is not None:
+            all_tex = [cv2.cvtColor(img, cv2.COLOR_BGR2RGB)]
+            mids = np.zeros(len(tris), np.int64)
+    parts: list[TexturedMesh] = []
+    if has_uv and any(t.ndim >= 2 for t in all_tex):
         uvs = uvs_flat.reshape(-1, 3, 2)
-        part = TexturedMesh("object", verts, tris, uvs, tex, is_object=True)
-    else:
-        tex = _object_speckle(rng)
-        vc = np.asarray(m.vertex_colors, np.float32) if m.has_vertex_colors() else None
-        part = TexturedMesh("object", verts, tris, box_uvs(verts, tris, 0.5), tex, is_object=True, vertex_colors=vc)
+        for mid in np.unique(mids):
+            tex = all_tex[mid] if 0 <= mid < len(all_tex) and all_tex[mid].ndim >= 2 else None
+            if tex is None:  # a material without a usable texture: print speckle on it
+                tex = _object_speckle(rng)
+            if tex.ndim == 2:
+                tex = np.repeat(tex[..., None], 3, 2)
+            sel = mids == mid
+            parts.append(TexturedMesh(f"object{mid}", verts, tris[sel], uvs[sel], np.ascontiguousarray(tex[..., :3], np.uint8),
+                                      is_object=True))
+        return parts
+    tex = _object_speckle(rng)
+    vc = np.asarray(m.vertex_colors, np.float32) if m.has_vertex_colors() else None
+    part = TexturedMesh("object", verts, tris, box_uvs(verts, tris, 0.5), tex, is_object=True, vertex_colors=vc)
     return [part]
 
 
@@ -429,7 +435,7 @@ def load_scene(name: str = "printed", seed: int = 0, texture_px: int = 1024) -> 
         ped = (0.09, 0.09)
     else:
         obj = _load_mesh_file(Path(name).expanduser(), rng)
-        base = float(obj[0].vertices[:, 2].min())
+        base = float(min(p.vertices[:, 2].min() for p in obj))
         lo, hi = obj[0].vertices.min(0), obj[0].vertices.max(0)
         ped = (max(0.03, 0.3 * (hi[0] - lo[0])), max(0.03, 0.3 * (hi[1] - lo[1])))
     if base <= 0.05:

@@ -86,3 +86,10 @@ def test_garbage_never_raises(fw):
     assert fw.handle(pk(13, 1, bytes([0])), 0.0) == [pk(13, 1, bytes([0, 12]))]
     assert fw.handle(pk(15, 1, bytes([0])), 0.0)[0][1:19] == b"Bitcraze Crazyflie"
     assert fw.handle(b"\xff", 0.0) == [b"\xff"]
+    events = []
+    fw.on_event = lambda name, fields: events.append(name)
+    n0 = fw.bad_packets
+    for _ in range(2500):
+        fw.handle(pk(8, 0, bytes([12, 0, 0])), 0.0)  # a go_to cut short
+    assert fw.bad_packets == n0 + 2500
+    assert len(events) <= 25  # counted, but reported a bounded number of times

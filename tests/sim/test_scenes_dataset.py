@@ -68,6 +68,19 @@ def test_user_mesh_file_is_placed_on_the_pedestal(tmp_path):
     res = Renderer(sc, K).render(look_at_T_world_cam([1.0, 0.0, 1.0], [0, 0, 1.0]))
     col = res.rgb[res.object_mask].mean(0)
     assert col[0] > 2 * col[1]  # vertex colours are used (red box)
+    # OBJ + MTL + PNG with UVs (written by open3d): the texture is used
+    tb = o3d.geometry.TriangleMesh.create_box(0.3, 0.2, 0.4, create_uv_map=True)
+    tex = np.zeros((64, 64, 3), np.uint8)
+    tex[:, :32] = (0, 200, 0)
+    tex[:, 32:] = (0, 0, 200)
+    tb.textures = [o3d.geometry.Image(tex)]
+    tb.triangle_material_ids = o3d.utility.IntVector([0] * len(tb.triangles))
+    o3d.io.write_triangle_mesh(str(tmp_path / "tbox.obj"), tb)
+    assert (tmp_path / "tbox.mtl").exists()
+    sc2 = load_scene(str(tmp_path / "tbox.obj"))
+    res2 = Renderer(sc2, K).render(look_at_T_world_cam([1.0, 0.3, 1.0], [0, 0, 1.0]))
+    col2 = res2.rgb[res2.object_mask].mean(0)
+    assert col2[0] < 1.0 and col2[1] > 20 and col2[2] > 5  # only the texture's green and blue
     with pytest.raises(SimError, match="does not exist"):
         load_scene(str(tmp_path / "nope.obj"))
     big = o3d.geometry.TriangleMesh.create_box(10, 10, 10)
@@ -158,3 +171,25 @@ def test_render_nerf_dataset(tmp_path):
         assert u == pytest.approx(162.0, abs=1.0) and v == pytest.approx(122.0, abs=1.0)  # look-at the centre
         assert mask[int(v), int(u)] == 255 and 0.01 < (mask > 0).mean() < 0.5
     assert (out / "object.ply").exists() and (out / "object_mesh.ply").exists()
+
+
+def test_motion_blur_follows_the_velocity_and_exposure_gain():
+    from n3dr.sim.camera import image_motion_px
+
+    sc = load_scene("printed")
+    T = look_at_T_world_cam([-1.0, 0.0, 1.0], [0.0, 0.0, 1.0])  # camera x axis = world -y
+    rgb = Renderer(sc, K).render(T).rgb
+    # flying sideways at 1 m/s along world +y (camera -x) for 8 ms, scene 1 m away: +1.46 px in u
+    shift = image_motion_px(K, T, np.array([0.0, 1.0, 0.0]), 0.0, 1.0, 0.008)
+    assert shift == pytest.approx([183.0 * 0.008, 0.0], abs=1e-6)
+    fast = image_motion_px(K, T, np.array([0.0, 4.0, 0.0]), 0.0, 1.0, 0.008)
+    sharp = apply_sensor(rgb, mode="bw", rng=None)
+    blurred = apply_sensor(rgb, mode="bw", rng=None, blur_shift_px=fast)
+    lap = lambda im: cv2.Laplacian(im, cv2.CV_32F).var()  # noqa: E731 - sharpness
+    assert lap(blurred) < 0.6 * lap(sharp)
+    # blur is directional: horizontal gradients drop much more than vertical ones
+    gx = lambda im: np.abs(np.diff(im.astype(np.float32), axis=1)).mean()  # noqa: E731
+    gy = lambda im: np.abs(np.diff(im.astype(np.float32), axis=0)).mean()  # noqa: E731
+    assert gx(blurred) / gx(sharp) < 0.8 * gy(blurred) / gy(sharp)
+    bright = apply_sensor(rgb, mode="bw", rng=None, exposure_gain=1.5)
+    assert bright.mean() > 1.3 * sharp.mean()
