@@ -73,6 +73,9 @@ class SfmConfig(Section):
     )
     abs_pose_min_num_inliers: int = Field(20, ge=6, description="Registration: minimum PnP inliers.")
     max_reg_trials: int = Field(4, ge=1, description="Registration attempts of one image before it is reported unregistered.")
+    requeue_after_new_images: int = Field(
+        10, ge=1, description="Images given up on are tried again once this many more images are registered."
+    )
     global_refine_growth: float = Field(
         1.3, gt=1.0, description="Global bundle adjustment after a merge once the model has grown by this factor."
     )

@@ -214,14 +214,12 @@ class SfmPipeline:
             self._skip(frame.key, "duplicate frame name")
             return
         self._keys.add(frame.key)
-        prior = frame.prior_m
-        if prior is not None and not (len(prior) == 3 and all(isinstance(v, (int, float)) and math.isfinite(v) for v in prior)):
-            self._skip(frame.key, f"non-finite position prior {list(prior)}; image used without it", what="prior")
-            prior = None
+        prior = _as_position(frame.prior_m)
+        if frame.prior_m is not None and prior is None:
+            self._skip(frame.key, f"non-finite position prior {list(frame.prior_m)}; image used without it", what="prior")
         elif prior is None and self.cfg.use_pose_priors and self.expect_priors:
             self._skip(frame.key, "no position prior; image used without it", what="prior")
-        frame = Frame(frame.key, frame.path, frame.uav, frame.section, frame.camera,
-                      tuple(float(v) for v in prior) if prior is not None else None)  # type: ignore[arg-type]
+        frame = Frame(frame.key, frame.path, frame.uav, frame.section, frame.camera, prior)
         if self.trigger.on_frame(frame.uav, frame.section, now) == "section":
             self._schedule_merge("section")
         await self._slots.acquire()
@@ -442,6 +440,19 @@ class SfmPipeline:
             if await self.owner.run(call_owner, "needs_global_refinement"):
                 self.timings["global_s"] += await self.owner.run(call_owner, "refine_global")
             return m
+
+
+def _as_position(p: Any) -> tuple[float, float, float] | None:
+    """A finite (x, y, z) tuple of floats, or None when ``p`` is absent or not one."""
+    if p is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in p)
+    except (TypeError, ValueError):
+        return None
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        return None
+    return vals  # type: ignore[return-value]
 
 
 def _finite(d: dict[str, Any]) -> dict[str, Any]:

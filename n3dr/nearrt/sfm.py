@@ -343,6 +343,7 @@ class LiveModel:
         self._cache_dirty = True
         self._global_num_reg = 0
         self._resolved_at = 0
+        self._requeued_at = 0
         self._merges = 0
         self._restore()
 
@@ -528,6 +529,12 @@ class LiveModel:
     def register(self) -> RegisterReport:
         """Register every pending image that can be: PnP, triangulation, local BA."""
         t0 = time.perf_counter()
+        if self.given_up and self._num_reg() >= self._requeued_at + self.cfg.requeue_after_new_images:
+            # the model has grown since these failed: they may see it now (UAVs meeting again)
+            for i in self.given_up:
+                self.pending[i] = 0
+            self.given_up.clear()
+            self._requeued_at = self._num_reg()
         todo = {i for i in self.pending if i in self.ready}
         attempted = tuple(self._name(i) for i in todo)
         if not todo:

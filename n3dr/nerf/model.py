@@ -91,6 +91,8 @@ class NerfModel(nn.Module):
         R = o.shape[0]
         edges = self._initial_edges(R, p.n_prop_samples[0], o.device, train, gen)
         prop_edges, prop_weights = [], []
+        # the proposal networks only place samples: no pose gradient flows through them
+        o, d = o.detach(), d.detach()
         n_next = list(p.n_prop_samples[1:]) + [p.n_field_samples]
         for prop, n in zip(self.proposals, n_next, strict=True):
             mid = 0.5 * (edges[:, 1:] + edges[:, :-1])

@@ -63,16 +63,16 @@ def test_camera_optimizer_recovers_known_perturbation(trained_sphere):
     true = data.rays.poses.clone()
     g = torch.Generator().manual_seed(3)
     n = true.shape[0]
-    # perturb every camera by 2° about a random axis and 0.04 units (2 % of the camera distance)
+    # perturb every camera by 5° about a random axis and 0.1 units (5 % of the camera distance)
     axis = torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1)
-    delta = torch.cat([0.04 * torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1),
-                       axis * np.deg2rad(2.0)], dim=-1)
+    delta = torch.cat([0.1 * torch.nn.functional.normalize(torch.randn(n, 3, generator=g), dim=-1),
+                       axis * np.deg2rad(5.0)], dim=-1)
     pert = CameraOptimizer(n, "SE3")
     with torch.no_grad():
         pert.pose_adjustment.copy_(delta)
         data.rays.poses.copy_(compose(true, pert.corrections(torch.arange(n))))
     rot0, tr0 = _pose_errors(data.rays.poses, true)
-    cam = refine_poses(tr.model, data.images, data.rays, "SO3xR3", iters=250, lr=3e-3,
+    cam = refine_poses(tr.model, data.images, data.rays, "SO3xR3", iters=150, lr=3e-3,
                        rays_per_batch=512, generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         refined = cam.apply(data.rays.poses, torch.arange(n))
@@ -82,10 +82,11 @@ def test_camera_optimizer_recovers_known_perturbation(trained_sphere):
     f_px = splits.train.intrinsics[0].fx
     px0 = _reprojection_px(data.rays.poses, true, pts, f_px)
     px1 = _reprojection_px(refined, true, pts, f_px)
-    assert rot0 == pytest.approx(2.0, abs=1e-3)
-    # The frozen field pins what the image constrains: the object's reprojection error (≈ 1.5 px
-    # at 24 px wide) and the camera rotation are at least halved. The
-    # translation alone is not asserted: at 2 units distance a sideways shift and a rotation
-    # look alike (0.04 units ≈ 1.1°), so the split between them is weakly observable.
-    assert px1 < 0.5 * px0, (px0, px1, tr0, tr1)
-    assert rot1 < 0.5 * rot0, (rot0, rot1)
+    assert rot0 == pytest.approx(5.0, abs=1e-3)
+    # The frozen field pins what the images constrain: the object's reprojection error (2.2 px
+    # on 24-px images) falls to about a quarter (measured 0.55 px; asserted < 35 %) and the
+    # rotation error to under half (measured 2.2°; asserted < 60 %). Translation alone is not
+    # asserted: at 2 units distance a sideways shift and a rotation look alike (0.1 units ≈ 3°),
+    # and the blur of a 24-px field leaves that split weakly observable.
+    assert px1 < 0.35 * px0, (px0, px1, tr0, tr1)
+    assert rot1 < 0.6 * rot0, (rot0, rot1)

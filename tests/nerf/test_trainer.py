@@ -1,0 +1,73 @@
+"""Training: the test preset overfits the sphere, NaN stops with the last good checkpoint, resume."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from n3dr.evaluate.metrics import psnr
+from n3dr.nerf.config import NerfConfig
+from n3dr.nerf.data import load_dataset_dir
+from n3dr.nerf.export import render_image
+from n3dr.nerf.trainer import Trainer, TrainingDivergedError, latest_checkpoint, resolve_params
+
+
+@pytest.mark.slow
+def test_test_preset_overfits_tiny_scene_above_30_db(trained_sphere):
+    tr, splits, summary = trained_sphere
+    assert summary["steps"] == 300
+    values = []
+    for i in range(len(splits.train)):
+        r = render_image(tr.model, tr.data.rays, i, tr.data.hw, appearance_idx=i)
+        values.append(psnr(r["rgb"], splits.train.images[i] / 255.0))
+    # measured 31.4 dB with seed 0 (8 views, 24 px, 300 steps); the issue's bar is 30 dB
+    assert sum(values) / len(values) > 30.0, values
+
+
+def _quick_cfg(**kw) -> NerfConfig:
+    return NerfConfig(preset="test", camera_opt="SO3xR3", threads=1, **kw)
+
+
+def test_nan_loss_stops_with_clear_error_and_keeps_last_good_checkpoint(sphere_dir, tmp_path):
+    splits = load_dataset_dir(sphere_dir)
+    params = resolve_params(_quick_cfg()).with_(max_iters=50, checkpoint_every_iters=4, rays_per_batch=64)
+
+    def poison(trainer: Trainer, step: int) -> None:
+        if step == 6:  # after the step-4 checkpoint, corrupt the field
+            with torch.no_grad():
+                trainer.model.field.encoding.table.fill_(float("nan"))
+
+    tr = Trainer(splits.train, _quick_cfg(), tmp_path, params=params, callbacks=[poison])
+    with pytest.raises(TrainingDivergedError) as ei:
+        tr.train()
+    msg = ei.value.one_line()
+    assert "step 6" in msg and "step_0000004.pt" in msg
+    ck = latest_checkpoint(tmp_path)
+    assert ck is not None and ck.name == "step_0000004.pt"
+    state = torch.load(ck, weights_only=True)
+    assert state["step"] == 4
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_resume_continues_from_checkpoint(sphere_dir, tmp_path):
+    splits = load_dataset_dir(sphere_dir)
+    p = resolve_params(_quick_cfg()).with_(rays_per_batch=64, checkpoint_every_iters=5)
+    Trainer(splits.train, _quick_cfg(), tmp_path, params=p.with_(max_iters=5)).train()
+    tr2 = Trainer(splits.train, _quick_cfg(), tmp_path, params=p.with_(max_iters=8))
+    out = tr2.train()
+    assert out["steps"] == 8  # 5 restored + 3 new, not 8 new
+    assert latest_checkpoint(tmp_path).name == "step_0000008.pt"
+    assert (tmp_path / "transforms.json").exists()
+
+
+def test_occupancy_sampler_trains_and_skips_space(sphere_dir, tmp_path):
+    splits = load_dataset_dir(sphere_dir)
+    cfg = NerfConfig(preset="test", camera_opt="off", threads=1, sampler="occupancy")
+    p = resolve_params(cfg).with_(max_iters=80)
+    tr = Trainer(splits.train, cfg, tmp_path, params=p)
+    first = tr.train_step()["psnr"]
+    out = tr.train()
+    occ = float(tr.model.occupancy.occupied.float().mean())
+    # the grid has carved away part of the cube and training has improved the fit
+    assert occ < 0.9, occ
+    assert out["train_psnr_ema"] > first + 3.0, (first, out["train_psnr_ema"])
