@@ -98,6 +98,11 @@ def run_size(n_images: int, args: argparse.Namespace, cfg: Any) -> dict[str, Any
         print(f"  merge {i}: {len(upto[i])} images, scratch {dt:.2f} s ({n_reg} reg, {mre:.3f} px) "
               f"vs streaming {lat[i]:.2f} s ({merges[i]['num_reg']} reg, {merges[i]['mean_reproj_error_px']:.3f} px)", flush=True)
         shutil.rmtree(tmp, ignore_errors=True)
+    print(f"  per-frame latency p50 {stats.get('frame_latency_p50_s')} s, max {stats.get('frame_latency_max_s')} s; "
+          f"worker job time {stats['timings_s']}; owner calls (wall, queue incl.) {stats.get('owner_calls_s')}", flush=True)
+    for m in merges:
+        print(f"  merge {m['iteration']}: {m['trigger']}, {m['n_images']} images, latency {m['latency_s']:.2f} s, "
+              f"merge step {m['merge_s']:.2f} s, resolved {m['resolved_from_scratch']} {m['reason']}", flush=True)
     sp = [s["scratch_s"] / max(s["stream_latency_s"], 1e-9) for s in scratch]
     res = {
         "n_images": n_images,
@@ -118,6 +123,12 @@ def run_size(n_images: int, args: argparse.Namespace, cfg: Any) -> dict[str, Any
         "scratch_detail": scratch,
         "stream_wall_s": stream_wall,
         "timings_s": stats["timings_s"],
+        "owner_calls_s": stats.get("owner_calls_s"),
+        "owner_calls_max_s": stats.get("owner_calls_max_s"),
+        "frame_latency_p50_s": stats.get("frame_latency_p50_s"),
+        "frame_latency_max_s": stats.get("frame_latency_max_s"),
+        "merge_detail": [{k: m[k] for k in ("iteration", "trigger", "n_images", "num_reg", "latency_s", "merge_s",
+                                            "resolved_from_scratch", "reason")} for m in merges],
         "worker_restarts": stats["worker_restarts"],
         "errors": stats["errors"],
     }

@@ -76,8 +76,10 @@ class SfmConfig(Section):
     requeue_after_new_images: int = Field(
         10, ge=1, description="Images given up on are tried again once this many more images are registered."
     )
+    global_ba_max_refinements: int = Field(2, ge=1, description="Live model: rounds of retriangulation + global BA per refinement (COLMAP: 5).")
+    global_ba_max_iterations: int = Field(50, ge=5, description="Live model: solver iterations of each global BA.")
     global_refine_growth: float = Field(
-        1.3, gt=1.0, description="Global bundle adjustment after a merge once the model has grown by this factor."
+        1.5, gt=1.0, description="Global bundle adjustment after a merge once the model has grown by this factor."
     )
     inline_global_max_images: int = Field(
         40, ge=0, description="Up to this model size global BA runs as soon as the model has grown enough; beyond, after a merge."

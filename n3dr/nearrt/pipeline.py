@@ -25,6 +25,7 @@ import contextlib
 import json
 import logging
 import math
+import statistics
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -168,6 +169,10 @@ class SfmPipeline:
         self._bg: list[asyncio.Task[Any]] = []
         self._iteration = 0
         self._closed = False
+        self.owner_s: dict[str, float] = {}
+        self.owner_max_s: dict[str, float] = {}
+        self.frame_s: list[float] = []
+        """Per frame: submit → registration attempted (the pipeline's per-image latency)."""
         self.timings: dict[str, float] = {"extract_s": 0.0, "match_s": 0.0, "register_s": 0.0, "global_s": 0.0}
 
     # -- lifecycle
@@ -178,7 +183,7 @@ class SfmPipeline:
         self._iteration = max(existing, default=-1) + 1
         self.workers.start()
         self.owner.start()
-        await self.owner.run(call_owner, "unregistered")  # opens the database now
+        await self._owner("unregistered")  # opens the database now
         self._bg = [
             asyncio.create_task(self._register_loop(), name="sfm-register"),
             asyncio.create_task(self._idle_loop(), name="sfm-idle"),
@@ -246,14 +251,24 @@ class SfmPipeline:
         """End of capture: merge the rest, then the final model (global refinement) to ``out_dir``."""
         await self.merge_now("final")
         await self._merges_idle()
-        rep: MergeReport = await self.owner.run(call_owner, "finalize", str(out_dir))
-        for name in await self.owner.run(call_owner, "unregistered"):
+        rep: MergeReport = await self._owner("finalize", str(out_dir))
+        for name in await self._owner("unregistered"):
             if not any(s["file"] == name for s in self.skipped):
                 self._skip(name, "not registered (too few verified matches to the model)", what="unregistered")
         self.registered = set(rep.registered)
         return rep
 
     # -- internals
+    async def _owner(self, method: str, *args: Any) -> Any:
+        """Call ``LiveModel.<method>`` in the owner process; wall time (queue included) to ``owner_s``."""
+        t0 = time.perf_counter()
+        try:
+            return await self.owner.run(call_owner, method, *args)
+        finally:
+            dt = time.perf_counter() - t0
+            self.owner_s[method] = self.owner_s.get(method, 0.0) + dt
+            self.owner_max_s[method] = max(self.owner_max_s.get(method, 0.0), dt)
+
     def _spawn(self, coro: Any) -> asyncio.Task[Any]:
         t = asyncio.create_task(coro)
         self._tasks.add(t)
@@ -300,7 +315,7 @@ class SfmPipeline:
                 else CameraSpec.unknown(res.width, res.height)
             )
             assert res.feature_path is not None
-            await self.owner.run(call_owner, "add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m))
+            await self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m))
             cands = select_match_candidates(
                 fr.prior_m, self._ingested_priors,
                 n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
@@ -321,7 +336,7 @@ class SfmPipeline:
                 path = mr.out_path
             waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
             self._reg_waiters[fr.key] = waiter
-            await self.owner.run(call_owner, "add_matches", path, fr.key)
+            await self._owner("add_matches", path, fr.key)
             self._register_wake.set()
             await waiter
         except asyncio.CancelledError:
@@ -333,6 +348,7 @@ class SfmPipeline:
             self._skip(fr.key, f"failed: {type(e).__name__}: {e}")
         finally:
             self._reg_waiters.pop(fr.key, None)
+            self.frame_s.append(time.monotonic() - p.t_in)
             if not p.checked.done():
                 p.checked.set_result(None)
             if not p.done.done():
@@ -344,7 +360,7 @@ class SfmPipeline:
             await self._register_wake.wait()
             self._register_wake.clear()
             try:
-                rep: RegisterReport = await self.owner.run(call_owner, "register")
+                rep: RegisterReport = await self._owner("register")
             except asyncio.CancelledError:
                 raise
             except Exception as e:
@@ -418,7 +434,7 @@ class SfmPipeline:
             it = self._iteration
             self._iteration += 1
             out = self.merges_dir / f"{it:04d}"
-            rep: MergeReport = await self.owner.run(call_owner, "merge", it, str(out))
+            rep: MergeReport = await self._owner("merge", it, str(out))
             latency = time.monotonic() - t_last_in
             m = MergeOutcome(
                 it, str(out), trigger, len(batch), rep.num_images, rep.num_reg, rep.num_points,
@@ -437,8 +453,8 @@ class SfmPipeline:
             with contextlib.suppress(asyncio.QueueFull):
                 self._merge_queue.put_nowait(m)
             # Global refinement as the model grows, after the cloud is out (off the latency path).
-            if await self.owner.run(call_owner, "needs_global_refinement"):
-                self.timings["global_s"] += await self.owner.run(call_owner, "refine_global")
+            if await self._owner("needs_global_refinement"):
+                self.timings["global_s"] += await self._owner("refine_global")
             return m
 
 
@@ -476,6 +492,10 @@ def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: fl
             "merges": [asdict(m) for m in pipeline.merges],
             "skipped": pipeline.skipped,
             "timings_s": {**pipeline.timings, "wall_s": wall_s},
+            "owner_calls_s": pipeline.owner_s,
+            "owner_calls_max_s": pipeline.owner_max_s,
+            "frame_latency_p50_s": statistics.median(pipeline.frame_s) if pipeline.frame_s else None,
+            "frame_latency_max_s": max(pipeline.frame_s) if pipeline.frame_s else None,
             "errors": pipeline.errors,
             "worker_restarts": pipeline.workers.restarts,
             "owner_restarts": pipeline.owner.restarts,

@@ -17,6 +17,8 @@ import functools
 import logging
 import multiprocessing
 import os
+import threading
+import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -39,14 +41,29 @@ def single_thread_env() -> None:
         os.environ[k] = "1"
 
 
+def _exit_with_parent() -> None:
+    """Leave when the parent process dies (a killed daemon must not strand its workers)."""
+    parent = os.getppid()
+
+    def watch() -> None:
+        while True:
+            time.sleep(1.0)
+            if os.getppid() != parent:
+                os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def worker_init() -> None:
     """Initializer of feature/matching workers."""
     single_thread_env()
+    _exit_with_parent()
 
 
 def owner_init(work_dir: str, image_root: str, cfg_json: dict[str, Any]) -> None:
     """Initializer of the owner process: single-threaded, then open the live model."""
     single_thread_env()
+    _exit_with_parent()
     from n3dr.nearrt import sfm
 
     sfm.owner_init(work_dir, image_root, cfg_json)

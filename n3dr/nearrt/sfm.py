@@ -344,6 +344,7 @@ class LiveModel:
         self._global_num_reg = 0
         self._resolved_at = 0
         self._requeued_at = 0
+        self._auto_init_at = 0
         self._merges = 0
         self._restore()
 
@@ -501,8 +502,13 @@ class LiveModel:
                 rel = None
             if rel is not None:
                 init = (pair, rel)
+        mopts.init_min_tri_angle = float(self.cfg.init_auto_min_tri_angle_deg)
         if init is None:
-            mopts.init_min_tri_angle = float(self.cfg.init_auto_min_tri_angle_deg)
+            init = self._first_image_pair(mapper, mopts)
+        n_ready = len([i for i in self.pending if i in self.ready])
+        if init is None and n_ready >= 2 * max(self._auto_init_at, 4):
+            # COLMAP's exhaustive search tries many pairs: only as the images double
+            self._auto_init_at = n_ready
             found = mapper.find_initial_image_pair(mopts, -1, -1)
             if found is not None:
                 init = found
@@ -525,6 +531,31 @@ class LiveModel:
             rec.extract_colors_for_image(i, str(self.image_root))
         self.rec = rec
         return True
+
+    def _first_image_pair(self, mapper: Any, mopts: Any) -> tuple[tuple[int, int], Any] | None:
+        """The first image of a UAV with one of its later images: the widest baseline first."""
+        graph = self._cache.correspondence_graph
+        by_uav: dict[int, list[int]] = {}
+        for name in self.order:
+            iid = self.id_of[name]
+            if iid in self.pending and iid in self.ready and self._cache.exists_image(iid):
+                by_uav.setdefault(self.uav_of.get(name, 0), []).append(iid)
+        for ids in sorted(by_uav.values(), key=len, reverse=True):
+            first = ids[0]
+            tried = 0
+            for other in reversed(ids[1:]):
+                if graph.num_matches_between_images(first, other) < mopts.init_min_num_inliers:
+                    continue
+                tried += 1
+                try:
+                    rel = mapper.estimate_initial_two_view_geometry(mopts, first, other)
+                except (IndexError, KeyError, ValueError, RuntimeError):
+                    rel = None
+                if rel is not None:
+                    return (first, other), rel
+                if tried >= 6:
+                    break
+        return None
 
     def register(self) -> RegisterReport:
         """Register every pending image that can be: PnP, triangulation, local BA."""
@@ -611,8 +642,10 @@ class LiveModel:
 
     def _global_refinement(self, mapper: Any, opts: Any) -> None:
         mopts = opts.get_mapper()
+        mopts.ba_global_ignore_redundant_points3D = True
+        opts.ba_global_max_num_iterations = int(self.cfg.global_ba_max_iterations)
         mapper.iterative_global_refinement(
-            opts.ba_global_max_refinements, opts.ba_global_max_refinement_change, mopts,
+            int(self.cfg.global_ba_max_refinements), opts.ba_global_max_refinement_change, mopts,
             opts.get_global_bundle_adjustment(), opts.get_triangulation(), False,
         )
         mapper.filter_frames(mopts)

@@ -31,5 +31,6 @@ class NerfConfig(Section):
     resume: bool = Field(True, description="Continue from the last checkpoint in the run folder when one exists.")
     export_mesh: bool = Field(True, description="Export point_cloud.ply and a Poisson mesh.ply after training.")
     export_video: bool = Field(True, description="Render an orbit video after training.")
-    video_frames: int = Field(60, ge=2, description="Frames of the orbit video.")
-    point_cloud_views: int = Field(16, ge=1, description="Training views rendered for the depth point cloud.")
+    video_frames: int = Field(24, ge=2, description="Frames of the orbit video.")
+    export_scale: float = Field(0.5, gt=0.0, le=1.0, description="Image scale of the orbit video and the point-cloud renders (CPU rendering is slow).")
+    point_cloud_views: int = Field(8, ge=1, description="Training views rendered for the depth point cloud.")

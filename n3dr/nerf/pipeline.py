@@ -47,6 +47,15 @@ def evaluate_heldout(tr: Trainer, test: ImageSet, out_dir: Path, lpips_net: str 
             "test_pose_refine_s": refine_s}
 
 
+def _scaled(s: ImageSet, views: list[int], scale: float) -> ImageSet:
+    """The chosen views of an image set with images and intrinsics resized by ``scale``."""
+    import cv2
+
+    cams = [s.intrinsics[i].scaled(scale) for i in views]
+    imgs = np.stack([cv2.resize(s.images[i], (cams[0].width, cams[0].height), interpolation=cv2.INTER_AREA) for i in views])
+    return ImageSet(imgs, s.T_world_cam[views], cams, [s.file_paths[i] for i in views])
+
+
 def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Console | None = None,
                 lpips_net: str | None = "alex") -> dict:
     """Train on ``dataset_dir`` into ``run_dir`` and write metrics.json, renders, video, cloud, mesh."""
@@ -64,7 +73,7 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
         m = metrics["test"]["mean"]
         console.print("held-out: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
     run_dir = Path(run_dir)
-    cam0 = splits.train.intrinsics[0]
+    cam0 = splits.train.intrinsics[0].scaled(cfg.export_scale)
     T_norm = tr.data.rays.poses.cpu().numpy()
     T4 = np.tile(np.eye(4), (len(T_norm), 1, 1))
     T4[:, :3, :4] = T_norm
@@ -74,7 +83,11 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
         n = tr.data.n
         views = sorted({int(round(k)) for k in np.linspace(0, n - 1, min(cfg.point_cloud_views, n))})
         cam_opt = tr.model.camera_opt if tr.model.camera_opt.mode != "off" else None
-        P, C, eyes = E.depth_point_cloud(tr.model, tr.data.rays, tr.data.hw, views, cam_opt)
+        small = to_tensors(_scaled(splits.train, views, cfg.export_scale), tr.norm, tr.device)
+        if cam_opt is not None:  # carry the refined poses of those views over
+            with torch.no_grad():
+                small.rays.poses.copy_(cam_opt.apply(tr.data.rays.poses[views], torch.tensor(views, device=tr.device)))
+        P, C, eyes = E.depth_point_cloud(tr.model, small.rays, small.hw, list(range(len(views))), None)
         metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(eyes), run_dir)
     E.write_json(run_dir / "metrics.json", metrics)
     return metrics

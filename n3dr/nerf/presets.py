@@ -95,7 +95,7 @@ CPU = NerfParams(
     hidden_dim=64, hidden_dim_color=64, appearance_dim=16,
     sampler="occupancy", n_prop_samples=(64, 32), n_field_samples=24,
     prop_n_levels=5, prop_log2_table_size=15, prop_max_res=(64, 128),
-    occ_res=128, occ_candidates=192, occ_max_samples=48, occ_update_every=16,
+    occ_res=96, occ_candidates=192, occ_max_samples=48, occ_update_every=16,
     occ_update_fraction=0.125, occ_warmup_iters=48,
     rays_per_batch=1024, max_iters=100000, max_minutes=9.0,
     lr_decay_progress=1.0, camera_lr_decay_progress=0.5,

@@ -110,6 +110,14 @@ def to_tensors(s: ImageSet, norm: SceneNormalization, device) -> ImageTensors:
     return ImageTensors(torch.from_numpy(s.images).to(device), rays, masks, s.intrinsics, s.file_paths)
 
 
+def make_adam(params: list, lr: float) -> torch.optim.Optimizer:
+    """Adam (eps 1e-15, nerfacto's) with the fused kernel where this torch build has it."""
+    try:
+        return torch.optim.Adam(params, lr=lr, eps=1e-15, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # pragma: no cover - older torch / devices
+        return torch.optim.Adam(params, lr=lr, eps=1e-15)
+
+
 def exp_decay(lr0: float, lr1: float, x: float) -> float:
     """Log-linear decay from lr0 (x = 0) to lr1 (x ≥ 1)."""
     x = min(max(x, 0.0), 1.0)
@@ -148,12 +156,13 @@ class Trainer:
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         for name, params_ in self.model.param_groups().items():
             lr = p.camera_lr if name == "camera_opt" else p.lr
-            self.optimizers[name] = torch.optim.Adam(params_, lr=lr, eps=1e-15)
+            self.optimizers[name] = make_adam(params_, lr)
         self.step = 0
         self.elapsed_s = 0.0
         self.source = source
         self.last_checkpoint: Path | None = None
         self.use_amp = self.device.type == "cuda" and p.amp
+        self.paused_s = 0.0  # time callbacks spent on their own work (evaluation), off the budget
 
     # -- schedules ------------------------------------------------------------------
     def progress(self) -> float:
@@ -257,7 +266,7 @@ class Trainer:
         if not torch.isfinite(loss):
             where = f"last good checkpoint: {self.last_checkpoint}" if self.last_checkpoint else "no checkpoint was written yet"
             raise TrainingDivergedError(
-                f"training diverged: the loss became {float(loss)} at step {self.step}; {where}",
+                f"training diverged: the loss became {float(loss.detach())} at step {self.step}; {where}",
                 hint="lower the learning rate or rays_per_batch, or resume from the checkpoint",
             )
         for o_ in self.optimizers.values():
@@ -291,7 +300,7 @@ class Trainer:
             task = bar.add_task("train", total=1000, info="")
             while self.progress() < 1.0:
                 stats = self.train_step()
-                self.elapsed_s = time.perf_counter() - t_start
+                self.elapsed_s = time.perf_counter() - t_start - self.paused_s
                 steps_here += 1
                 n_samples_total += stats["samples"]
                 psnr_ema = stats["psnr"] if psnr_ema is None else 0.9 * psnr_ema + 0.1 * stats["psnr"]

@@ -10,7 +10,13 @@ import pytest
 
 from n3dr.errors import InputError, NotBuiltError
 from n3dr.geometry import look_at_T_world_cam, opencv_to_opengl
-from n3dr.nerf.data import fit_normalization, focus_point, load_cameras, load_colmap, load_dataset_dir
+from n3dr.nerf.data import (
+    fit_normalization,
+    focus_point,
+    load_cameras,
+    load_colmap,
+    load_dataset_dir,
+)
 
 
 def _write_set(d, poses_cv, img_w=8, img_h=6, **meta):

@@ -1,0 +1,195 @@
+#!/usr/bin/env python
+"""NeRF benchmark: field throughput against a naive hash grid, and PSNR against wall time.
+
+    python scripts/bench_nerf.py [--quick] [--json PATH] [--threads 2]
+        [--scene sim|sphere|fox|none] [--minutes M] [--sampler proposal|occupancy|both]
+
+1. Field samples/s (forward + backward, 32 768 points, the cpu preset's field) with our hash
+   grid against the naive one (every level hashed, one gather per level and corner, the way
+   nerfstudio's pure-torch fallback does it), both in this run. Goal: ≥ 3×.
+2. PSNR of held-out views (two views per intermediate point, all at the end) against training wall time (the clock stops while evaluating) on
+   a simulated object (``n3dr.sim.dataset.render_nerf_dataset``; full-frame and object-mask
+   PSNR) and on fox (every 10th frame held out). The final point refines the held-out poses
+   with the field frozen, as ``n3dr reconstruct`` does; intermediate points do not.
+
+The machine is shared: the load average before and after each part is printed and stored.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MALLOC_MMAP_MAX_", "0")
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from n3dr.nerf.encodings import NaiveHashEncoding  # noqa: E402
+from n3dr.nerf.field import NerfactoField  # noqa: E402
+from n3dr.nerf.presets import CPU, GPU  # noqa: E402
+from n3dr.nerf.trainer import make_adam  # noqa: E402
+
+FOX = Path("/work/shared/datasets/fox")
+
+
+def load() -> float:
+    return os.getloadavg()[0]
+
+
+def field_throughput(naive: bool, params, n_points: int, reps: int) -> float:
+    """Samples/s of field forward + backward + Adam step on random points."""
+    torch.manual_seed(0)
+    f = NerfactoField(100, params.n_levels, params.log2_table_size, params.base_res, params.max_res,
+                      hidden_dim=params.hidden_dim, appearance_dim=params.appearance_dim)
+    if naive:
+        f.encoding = NaiveHashEncoding(params.n_levels, 2, params.log2_table_size, params.base_res, params.max_res)
+    opt = make_adam(list(f.parameters()), 1e-3)  # the same (fused) Adam for both
+    x = torch.rand(n_points, 3) * 2 - 1
+    d = torch.nn.functional.normalize(torch.randn(n_points, 3), dim=-1)
+    idx = torch.randint(0, 100, (n_points,))
+    times = []
+    for r in range(reps + 1):
+        t = time.perf_counter()
+        dens, rgb = f(x, d, idx)
+        (dens.mean() + rgb.mean()).backward()
+        opt.step()
+        opt.zero_grad(set_to_none=True)
+        if r:
+            times.append(time.perf_counter() - t)
+    return n_points / statistics.median(times)
+
+
+def bench_field(quick: bool) -> dict:
+    out = {}
+    configs = [("cpu", CPU)] if quick else [("cpu", CPU), ("gpu-sized", GPU)]
+    for name, p in configs:
+        la = load()
+        ours = field_throughput(False, p, 32768, 3 if quick else 5)
+        naive = field_throughput(True, p, 32768, 2 if quick else 3)
+        out[name] = {"ours_samples_per_s": ours, "naive_samples_per_s": naive, "speedup": ours / naive,
+                     "levels": p.n_levels, "log2_table": p.log2_table_size, "load_before": la, "load_after": load()}
+        print(f"field [{name}: L{p.n_levels} T=2^{p.log2_table_size}] ours {ours:,.0f} samples/s, "
+              f"naive {naive:,.0f} samples/s → {ours / naive:.2f}x (load {la:.1f}→{load():.1f})", flush=True)
+    return out
+
+
+def fox_splits(tmp: Path) -> Path:
+    meta = json.loads((FOX / "transforms.json").read_text())
+    frames = meta.pop("frames")
+    for f in frames:
+        f["file_path"] = str((FOX / f["file_path"]).resolve())
+    test = frames[::10]
+    train = [f for i, f in enumerate(frames) if i % 10]
+    (tmp / "transforms.json").write_text(json.dumps({**meta, "frames": train}))
+    (tmp / "transforms_test.json").write_text(json.dumps({**meta, "frames": test}))
+    return tmp
+
+
+def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_every_s: float,
+               camera_opt: str = "SO3xR3") -> dict:
+    """Train the cpu preset for ``minutes`` and evaluate held-out PSNR every ``eval_every_s``."""
+    from n3dr.evaluate.metrics import psnr
+    from n3dr.nerf.config import NerfConfig
+    from n3dr.nerf.data import load_dataset_dir
+    from n3dr.nerf.export import render_image
+    from n3dr.nerf.pipeline import evaluate_heldout
+    from n3dr.nerf.trainer import Trainer, resolve_params, to_tensors
+
+    cfg = NerfConfig(preset="cpu", max_minutes=minutes, sampler=sampler, threads=threads, camera_opt=camera_opt)
+    params = resolve_params(cfg)
+    splits = load_dataset_dir(dataset, params.max_width_px)
+    assert splits.test is not None
+    curve: list[dict] = []
+    state = {"next": eval_every_s}
+    test_t = None
+
+    def evaluate(tr: Trainer, step: int) -> None:
+        nonlocal test_t
+        if tr.elapsed_s < state["next"]:
+            return
+        t0 = time.perf_counter()
+        if test_t is None:
+            test_t = to_tensors(splits.test, tr.norm, tr.device)
+        tr.model.eval()
+        full, obj = [], []
+        for i in range(min(test_t.n, 2)):  # two full-size views per point: CPU rendering is slow
+            r = render_image(tr.model, test_t.rays, i, test_t.hw)
+            gt = splits.test.images[i] / 255.0
+            full.append(psnr(r["rgb"], gt))
+            if splits.test.masks is not None:
+                obj.append(psnr(r["rgb"], gt, splits.test.masks[i]))
+        tr.model.train()
+        pt = {"train_s": round(tr.elapsed_s, 1), "step": step, "psnr": float(np.mean(full)),
+              "psnr_object": float(np.mean(obj)) if obj else None, "load": load()}
+        curve.append(pt)
+        print(f"  {dataset.name} [{sampler}] t={pt['train_s']:6.1f}s step {step:5d}: PSNR {pt['psnr']:.2f}"
+              + (f", object {pt['psnr_object']:.2f}" if obj else "") + f" (load {pt['load']:.1f})", flush=True)
+        state["next"] += eval_every_s
+        tr.paused_s += time.perf_counter() - t0
+
+    with tempfile.TemporaryDirectory() as run:
+        la = load()
+        tr = Trainer(splits.train, cfg, Path(run), params=params, callbacks=[evaluate])
+        summary = tr.train()
+        tr.model.eval()
+        final = evaluate_heldout(tr, splits.test, Path(run) / "renders", lpips_net="alex")
+    m = final["mean"]
+    print(f"  {dataset.name} [{sampler}] final after {summary['elapsed_s']:.0f}s, {summary['steps']} steps "
+          f"({summary['it_per_s']:.2f} it/s, {summary['samples_per_s']:,.0f} samples/s), held-out poses refined: "
+          + ", ".join(f"{k} {v:.3f}" for k, v in m.items()), flush=True)
+    return {"curve": curve, "final": m, "train": summary, "sampler": sampler, "minutes": minutes,
+            "load_before": la, "load_after": load(), "n_train": len(splits.train), "n_test": len(splits.test),
+            "image_hw": [splits.train.height, splits.train.width]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short runs (1.5 min per scene)")
+    ap.add_argument("--json", type=Path, help="write the figures here")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--scene", choices=["sim", "fox", "both", "none"], default="both")
+    ap.add_argument("--minutes", type=float, help="training minutes per run (default 9, quick 1.5)")
+    ap.add_argument("--sampler", choices=["proposal", "occupancy", "both"], default="occupancy")
+    ap.add_argument("--n-train", type=int, default=100, help="simulated training views")
+    ap.add_argument("--skip-field", action="store_true")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    res: dict = {"threads": args.threads, "torch": torch.__version__, "cpus": os.cpu_count(),
+                 "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None}
+    if not args.skip_field:
+        res["field"] = bench_field(args.quick)
+    minutes = args.minutes or (1.5 if args.quick else 9.0)
+    samplers = ["proposal", "occupancy"] if args.sampler == "both" else [args.sampler]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        scenes = []
+        if args.scene in ("sim", "both"):
+            from n3dr.sim.dataset import render_nerf_dataset
+
+            t = time.perf_counter()
+            sim = render_nerf_dataset(tmp / "sim", scene="printed", n_train=args.n_train, n_test=10)
+            print(f"simulated dataset: {args.n_train} + 10 views in {time.perf_counter() - t:.0f}s", flush=True)
+            scenes.append(("sim", sim))
+        if args.scene in ("fox", "both"):
+            scenes.append(("fox", fox_splits(Path(tempfile.mkdtemp(dir=tmp)))))
+        for name, path in scenes:
+            for s in samplers:
+                res[f"psnr_{name}_{s}"] = psnr_curve(path, minutes, s, args.threads, eval_every_s=minutes * 60 / 4)
+    if args.json:
+        args.json.write_text(json.dumps(res, indent=2, default=float))
+        print(f"wrote {args.json}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
