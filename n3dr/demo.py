@@ -162,12 +162,21 @@ def main(argv: list[str] | None = None) -> int:
         stages[2].seconds = time.monotonic() - t0
         stages[2].status = "ok" if rc == 0 else "failed"
         stages[2].detail = f"see {logs / 'plan.log'}"
-    # 5. NeRF
+    # 5. NeRF on the SfM cameras (every 10th held out for metrics)
     run_dir = session.nerf_dir / "run"
+    dataset = session.nerf_dir / "dataset"
     if stages[1].status == "ok":
+        from n3dr.transforms_io import sfm_cameras_to_dataset
+
         t0 = time.monotonic()
-        rc = _cli(["reconstruct", str(sfm_out), "--preset", args.nerf_preset, "--max-minutes", str(args.nerf_minutes),
-                   "--out", str(run_dir)], console, logs / "reconstruct.log")
+        try:
+            n_train, n_test = sfm_cameras_to_dataset(sfm_out / "cameras.json", session.images_dir, dataset)
+            console.print(f"NeRF dataset: {n_train} training / {n_test} held-out SfM cameras → {dataset}")
+            rc = _cli(["reconstruct", str(dataset), "--preset", args.nerf_preset, "--max-minutes", str(args.nerf_minutes),
+                       "--out", str(run_dir)], console, logs / "reconstruct.log")
+        except N3drError as e:
+            console.print(f"[bold red]error:[/] {e.one_line()}")
+            rc = 2
         stages[3].seconds = time.monotonic() - t0
         stages[3].status = "ok" if rc == 0 else "failed"
         stages[3].detail = str(run_dir) if rc == 0 else f"exit code {rc}, see {logs / 'reconstruct.log'}"
