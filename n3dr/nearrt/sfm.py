@@ -120,6 +120,11 @@ def extract_features(job: ExtractJob) -> FeatureResult:
     kp, desc = _extractor(s.max_image_size_px, s.max_num_features, s.first_octave, s.peak_threshold).extract_from_uint8_array(gray)
     kpm = np.ascontiguousarray(pycolmap.keypoints_to_matrix(kp), dtype=np.float32)
     d = np.ascontiguousarray(desc.data, dtype=np.uint8)
+    if len(kpm) > s.max_num_features:
+        # SIFT's own limit is not applied on this path (2393 features seen on 324x244
+        # frames with a 1024 limit): keep the largest-scale ones, as COLMAP does.
+        keep = np.sort(np.argsort(-kpm[:, 2], kind="stable")[: s.max_num_features])
+        kpm, d = np.ascontiguousarray(kpm[keep]), np.ascontiguousarray(d[keep])
     if len(kpm) < s.min_features:
         return skipped(f"featureless: {len(kpm)} SIFT features < {s.min_features}", w, h, digest)
     out = Path(job.feature_path)
