@@ -19,8 +19,8 @@ from n3dr.nerf.renderer import composite, expected_depth, median_depth, render_w
 from n3dr.nerf.samplers import (
     OccupancyGrid,
     anneal_weights,
+    box_edges,
     compact_occupied,
-    inverse_unit_cube,
     pdf_edges,
     piecewise_edges,
 )
@@ -61,8 +61,11 @@ class NerfModel(nn.Module):
                 self.proposals.append(DensityField(p.prop_n_levels, p.prop_log2_table_size, p.base_res, mr, p.prop_width, 1))
         else:
             # alpha proxy: density over one field step inside the inner box
-            step = 2.0 * (p.camera_distance + 1.0) / p.occ_candidates
-            self.occupancy = OccupancyGrid(p.occ_res, 0.01, 0.95, step)
+            if p.occ_box is None:
+                step = 2.0 * (p.camera_distance + 1.0) / p.occ_candidates
+            else:
+                step = 2.0 * p.occ_box / p.occ_candidates
+            self.occupancy = OccupancyGrid(p.occ_res, 0.01, 0.95, step, box_half=p.occ_box)
         self.background = BackgroundModel() if p.background == "mlp" else None
         self.camera_opt = CameraOptimizer(n_images, camera_opt)  # type: ignore[arg-type]
 
@@ -121,10 +124,17 @@ class NerfModel(nn.Module):
             t0, t1 = edges[:, :-1], edges[:, 1:]
             valid = None
         else:
-            cand = self._initial_edges(R, p.occ_candidates, o.device, train, generator)
+            if p.occ_box is None:
+                cand = self._initial_edges(R, p.occ_candidates, o.device, train, generator)
+                hit = None
+            else:  # samples only inside the object box; the background model covers the rest
+                cand, hit = box_edges(o.detach(), d.detach(), p.occ_box, p.occ_candidates, p.near,
+                                      jitter=train, generator=generator)
             mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
             x = o[:, None, :] + d[:, None, :] * mid[..., None]
             occ = self.occupancy.query(x.reshape(-1, 3)).reshape(R, -1)
+            if hit is not None:
+                occ = occ & hit[:, None]
             t0, t1, valid = compact_occupied(cand, occ, p.occ_max_samples)
         S = t0.shape[1]
         mid = 0.5 * (t0 + t1)
@@ -178,7 +188,7 @@ class NerfModel(nn.Module):
         """Refresh the occupancy grid (occupancy sampler only); returns the occupied fraction."""
         if self.occupancy is None:
             return None
-        return self.occupancy.update(self.field.density, inverse_unit_cube, self.params.occ_update_fraction, generator)
+        return self.occupancy.update(self.field.density, self.occupancy.from_unit, self.params.occ_update_fraction, generator)
 
 
 class RayGenerator(nn.Module):

@@ -43,6 +43,7 @@ class NerfParams:
     occ_update_every: int = 16
     occ_update_fraction: float = 0.25
     occ_warmup_iters: int = 64
+    occ_box: float | None = None  # occupancy sampler: sample only inside ‖x‖∞ ≤ occ_box (None: whole ray)
     # scene
     camera_distance: float = 2.0
     near: float = 0.05
@@ -96,7 +97,7 @@ CPU = NerfParams(
     sampler="occupancy", n_prop_samples=(64, 32), n_field_samples=24,
     prop_n_levels=5, prop_log2_table_size=15, prop_max_res=(64, 128),
     occ_res=96, occ_candidates=192, occ_max_samples=48, occ_update_every=16,
-    occ_update_fraction=0.125, occ_warmup_iters=48,
+    occ_update_fraction=0.125, occ_warmup_iters=48, occ_box=1.0,
     rays_per_batch=1024, max_iters=100000, max_minutes=9.0,
     lr_decay_progress=1.0, camera_lr_decay_progress=0.5,
     c2f_start_levels=4.0, c2f_end_progress=0.3,

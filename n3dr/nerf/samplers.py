@@ -90,9 +90,11 @@ class OccupancyGrid(nn.Module):
     """
 
     def __init__(self, res: int = 128, alpha_threshold: float = 0.01, decay: float = 0.95,
-                 step_len: float = 0.01) -> None:
+                 step_len: float = 0.01, box_half: float | None = None) -> None:
         super().__init__()
         self.res = res
+        # None: the grid spans the contracted cube; else it spans the scene box ‖x‖∞ ≤ box_half
+        self.box_half = box_half
         self.alpha_threshold = alpha_threshold
         self.decay = decay
         self.step_len = step_len
@@ -107,7 +109,19 @@ class OccupancyGrid(nn.Module):
 
     def query(self, x: Tensor) -> Tensor:
         """Occupancy (N,) bool of normalised scene points x (N, 3)."""
-        return self.occupied.reshape(-1)[self.cell_index(to_unit_cube(x))]
+        return self.occupied.reshape(-1)[self.cell_index(self.to_unit(x))]
+
+    def to_unit(self, x: Tensor) -> Tensor:
+        """Scene points (N, 3) → grid coordinates in [0, 1]^3 (contracted cube or scene box)."""
+        if self.box_half is None:
+            return to_unit_cube(x)
+        return (x / self.box_half + 1.0) * 0.5
+
+    def from_unit(self, u: Tensor) -> Tensor:
+        """Inverse of :meth:`to_unit`: grid coordinates (N, 3) → scene points."""
+        if self.box_half is None:
+            return inverse_unit_cube(u)
+        return (u * 2.0 - 1.0) * self.box_half
 
     @torch.no_grad()
     def update(self, density_fn, inv_contract, fraction: float = 0.25,
@@ -145,6 +159,24 @@ def inverse_unit_cube(u: Tensor) -> Tensor:
     # ‖y‖ = 2 - 1/‖x‖  ⇒  ‖x‖ = 1 / (2 - ‖y‖)
     nx = 1.0 / (2.0 - n).clamp_min(1e-3)
     return torch.where(n <= 1.0, y, y / n * nx)
+
+
+def box_edges(o: Tensor, d: Tensor, half: float, n: int, near: float, *, jitter: bool = False,
+              generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    """Uniform edges (R, n + 1) over each ray's chord through the box ‖x‖∞ ≤ half, and hit (R,) bool.
+
+    Rays o, d (R, 3) (unit d); the chord starts no closer than ``near``. A ray that misses the box
+    gets zero-length intervals at ``near`` (hit False). Jitter is stratified per interval.
+    """
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    ta, tb = (-half - o) * inv, (half - o) * inv
+    tn = torch.minimum(ta, tb).amax(dim=-1).clamp_min(near)
+    tf = torch.maximum(ta, tb).amin(dim=-1)
+    hit = tf > tn
+    tf = torch.where(hit, tf, tn)
+    steps = torch.linspace(0.0, 1.0, n + 1, device=o.device, dtype=o.dtype)
+    u = _stratify(steps[None, :].expand(o.shape[0], n + 1).contiguous(), jitter, generator)
+    return tn[:, None] + (tf - tn)[:, None] * u, hit
 
 
 def compact_occupied(edges: Tensor, occupied: Tensor, max_samples: int) -> tuple[Tensor, Tensor, Tensor]:

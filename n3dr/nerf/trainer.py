@@ -110,6 +110,26 @@ def to_tensors(s: ImageSet, norm: SceneNormalization, device) -> ImageTensors:
     return ImageTensors(torch.from_numpy(s.images).to(device), rays, masks, s.intrinsics, s.file_paths)
 
 
+def tune_cpu_allocator() -> bool:
+    """Serve big tensors from the glibc heap instead of fresh mmaps (``MALLOC_MMAP_MAX_=0``).
+
+    Every step frees and re-allocates tens of MB of activations; with mmap each one page-faults
+    again (about 2x slower in eager mode on 2 cores). ``mallopt`` applies it in-process, so the
+    CLI needs no environment variable. Returns False where glibc is absent (no effect).
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        m_trim_threshold, m_mmap_max = -1, -4
+        ok = libc.mallopt(m_mmap_max, 0) == 1
+        libc.mallopt(m_trim_threshold, 1 << 30)  # keep freed heap memory for the next step
+        return ok
+    except (OSError, AttributeError):  # pragma: no cover - non-glibc platforms
+        return False
+
+
 def make_adam(params: list, lr: float) -> torch.optim.Optimizer:
     """Adam (eps 1e-15, nerfacto's) with the fused kernel where this torch build has it."""
     try:
@@ -143,6 +163,8 @@ class Trainer:
         self.console = console or Console(stderr=True)
         self.callbacks = callbacks or []
         self.device = pick_device(cfg)
+        if self.device.type == "cpu":
+            tune_cpu_allocator()
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
