@@ -98,6 +98,7 @@ async def _fly(config: N3drConfig, session: Session, console: Console) -> list:
             orbit_s = m.image_budget / (m.n_uavs * config.sim.camera_rate_hz) * 1.1
             stats = await capture_static_orbit(config, session, cache_dir=Path(".cache") / "cflib",
                                                orbit_duration_s=orbit_s, on_progress=lambda s: live.update(table(s)))
+        console.print()
         return stats
     finally:
         await lab.astop()
@@ -162,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
         stages[2].seconds = time.monotonic() - t0
         stages[2].status = "ok" if rc == 0 else "failed"
         stages[2].detail = f"see {logs / 'plan.log'}"
-    # 5. NeRF on the SfM cameras (every 10th held out for metrics)
+    # 5. NeRF on the SfM cameras (every 20th held out for metrics)
     run_dir = session.nerf_dir / "run"
     dataset = session.nerf_dir / "dataset"
     if stages[1].status == "ok":
@@ -170,7 +171,7 @@ def main(argv: list[str] | None = None) -> int:
 
         t0 = time.monotonic()
         try:
-            n_train, n_test = sfm_cameras_to_dataset(sfm_out / "cameras.json", session.images_dir, dataset)
+            n_train, n_test = sfm_cameras_to_dataset(sfm_out / "cameras.json", session.images_dir, dataset, test_every=20)
             console.print(f"NeRF dataset: {n_train} training / {n_test} held-out SfM cameras → {dataset}")
             rc = _cli(["reconstruct", str(dataset), "--preset", args.nerf_preset, "--max-minutes", str(args.nerf_minutes),
                        "--out", str(run_dir)], console, logs / "reconstruct.log")

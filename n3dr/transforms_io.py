@@ -57,7 +57,8 @@ def sfm_cameras_to_dataset(cameras_json: Path, image_root: Path, out_dir: Path, 
     """Split the registered cameras of ``n3dr sfm`` into ``transforms.json`` / ``transforms_test.json``.
 
     Every ``test_every``-th camera (in capture order) is held out for metrics; 0 holds out none.
-    Returns ``(n_train, n_test)``.
+    Images are linked (symlinks, nothing copied) as ``out_dir/images/uav<k>_<n>.png`` so that
+    every frame has a unique basename (renders are named after it). Returns ``(n_train, n_test)``.
     """
     try:
         data = json.loads(Path(cameras_json).read_text())
@@ -77,7 +78,13 @@ def sfm_cameras_to_dataset(cameras_json: Path, image_root: Path, out_dir: Path, 
             intr = CameraIntrinsics(int(k["width"]), int(k["height"]), p[0], p[1], p[2], p[3], tuple(p[4:8]))
         else:
             raise InputError(f"camera model {model} of {c['name']} is not supported for NeRF export")
-        posed.append(PosedImage(Path(image_root) / c["name"], np.asarray(c["T_world_cam"], float), intr))
+        src = (Path(image_root) / c["name"]).resolve()
+        link = out_dir / "images" / Path(c["name"]).as_posix().replace("/", "_")
+        link.parent.mkdir(parents=True, exist_ok=True)
+        if link.is_symlink() or link.exists():
+            link.unlink()
+        link.symlink_to(os.path.relpath(src, link.parent))
+        posed.append(PosedImage(link, np.asarray(c["T_world_cam"], float), intr))
     posed.sort(key=lambda im: str(im.path))
     test = [im for i, im in enumerate(posed) if test_every and i % test_every == test_every // 2]
     train = [im for im in posed if not any(im is t for t in test)]

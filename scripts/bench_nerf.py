@@ -95,8 +95,13 @@ def fox_splits(tmp: Path) -> Path:
     return tmp
 
 
+# the cpu preset before the speed-up (issue #6 follow-up): whole-ray candidates, 1024 rays,
+# 1/8 of the occupancy cells re-estimated per update; compare with ``--baseline``
+OLD_CPU = {"occ_box": None, "rays_per_batch": 1024, "occ_update_fraction": 0.125}
+
+
 def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_every_s: float,
-               camera_opt: str = "SO3xR3") -> dict:
+               camera_opt: str = "SO3xR3", baseline: bool = False) -> dict:
     """Train the cpu preset for ``minutes`` and evaluate held-out PSNR every ``eval_every_s``."""
     from n3dr.evaluate.metrics import psnr
     from n3dr.nerf.config import NerfConfig
@@ -107,6 +112,8 @@ def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_e
 
     cfg = NerfConfig(preset="cpu", max_minutes=minutes, sampler=sampler, threads=threads, camera_opt=camera_opt)
     params = resolve_params(cfg)
+    if baseline:
+        params = params.with_(**OLD_CPU)
     splits = load_dataset_dir(dataset, params.max_width_px)
     assert splits.test is not None
     curve: list[dict] = []
@@ -162,6 +169,8 @@ def main() -> int:
     ap.add_argument("--sampler", choices=["proposal", "occupancy", "both"], default="occupancy")
     ap.add_argument("--n-train", type=int, default=100, help="simulated training views")
     ap.add_argument("--skip-field", action="store_true")
+    ap.add_argument("--baseline", action="store_true", help="train the cpu preset as it was before the speed-up")
+    ap.add_argument("--dataset", type=Path, help="use this simulated dataset folder instead of rendering one")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     res: dict = {"threads": args.threads, "torch": torch.__version__, "cpus": os.cpu_count(),
@@ -173,7 +182,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         scenes = []
-        if args.scene in ("sim", "both"):
+        if args.scene in ("sim", "both") and args.dataset:
+            scenes.append(("sim", args.dataset))
+        elif args.scene in ("sim", "both"):
             from n3dr.sim.dataset import render_nerf_dataset
 
             t = time.perf_counter()
@@ -184,7 +195,8 @@ def main() -> int:
             scenes.append(("fox", fox_splits(Path(tempfile.mkdtemp(dir=tmp)))))
         for name, path in scenes:
             for s in samplers:
-                res[f"psnr_{name}_{s}"] = psnr_curve(path, minutes, s, args.threads, eval_every_s=minutes * 60 / 4)
+                res[f"psnr_{name}_{s}"] = psnr_curve(path, minutes, s, args.threads,
+                                                     eval_every_s=minutes * 60 / 4, baseline=args.baseline)
     if args.json:
         args.json.write_text(json.dumps(res, indent=2, default=float))
         print(f"wrote {args.json}")

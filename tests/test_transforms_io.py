@@ -48,6 +48,9 @@ def test_sfm_cameras_split(tmp_path: Path) -> None:
     n_train, n_test = sfm_cameras_to_dataset(tmp_path / "cameras.json", tmp_path / "images", tmp_path / "ds", test_every=10)
     assert (n_train, n_test) == (18, 2)
     test = json.loads((tmp_path / "ds" / "transforms_test.json").read_text())["frames"]
-    assert [f["file_path"] for f in test] == ["../images/uav0/00005.png", "../images/uav0/00015.png"]
+    assert [f["file_path"] for f in test] == ["images/uav0_00005.png", "images/uav0_00015.png"]
+    # Links, not copies, pointing at the session's images.
+    link = tmp_path / "ds" / "images" / "uav0_00005.png"
+    assert link.is_symlink() and link.resolve() == (tmp_path / "images" / "uav0" / "00005.png").resolve()
     with pytest.raises(InputError, match="cannot read"):
         sfm_cameras_to_dataset(tmp_path / "missing.json", tmp_path, tmp_path / "x")
