@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scene", default="printed", help="virtual-lab scene: printed, spot, tall or a mesh path")
     p.add_argument("--positioning", default="loco", choices=["loco", "optitrack", "sim"], help="positioning noise model")
     p.add_argument("--nerf-preset", default="cpu", choices=["cpu", "test", "gpu"], help="NeRF preset")
-    p.add_argument("--nerf-minutes", type=float, default=5.0, help="NeRF training budget in minutes")
+    p.add_argument("--nerf-minutes", type=float, default=4.0, help="NeRF training budget in minutes")
     p.add_argument("--sessions", default="sessions", help="folder the demo session is created in")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE", help="extra config override")
     args = p.parse_args(argv)
