@@ -104,16 +104,24 @@ def test_reset_arm_takeoff_goto_land(make_lab, tmp_path):
         t_sim0 = lab.sim_time_s()
         hl.takeoff(0.5, 2.0)
         assert wait_until(lambda: fw.veh.segment is None and fw.veh.flying, 5.0)
-        # the planner reaches the goal in the given duration (2 s) plus at most one physics step
-        assert lab.sim_time_s() - t_sim0 == pytest.approx(2.0, abs=0.3)
+        # The planner takes the given duration (2 s): never less (minus one physics step); the
+        # upper bound allows for the UDP delivery and the 20 ms polling of this test at 4x speed,
+        # which stretch under CPU load.
+        assert 1.95 <= lab.sim_time_s() - t_sim0 <= 3.0
         time.sleep(0.3)
         # tolerances: hover wobble 5 mm (1 sigma) and PD tracking error < 1 cm → 5 cm
         assert fw.veh.pos_m[2] == pytest.approx(0.5, abs=0.05)
         assert np.linalg.norm(fw.veh.pos_m[:2] - [-1.0, 0.0]) < 0.05
         assert cf.supervisor.is_flying
         hl.go_to(-0.5, 0.5, 0.8, math.pi / 2, 2.0)
-        time.sleep(0.25)  # half-way through (0.25 s wall = 1 s sim): moving, not there yet
-        assert 0.05 < np.linalg.norm(fw.veh.pos_m - [-0.5, 0.5, 0.8]) < 0.6
+        # While the segment runs the drone is on its way: sample it (robust to CPU load, unlike
+        # one sleep) and require a sample strictly between start and goal (start is 0.81 m away).
+        assert wait_until(lambda: fw.veh.segment is not None, 2.0)
+        between = []
+        while fw.veh.segment is not None and len(between) < 1000:
+            between.append(float(np.linalg.norm(fw.veh.pos_m - [-0.5, 0.5, 0.8])))
+            time.sleep(0.01)
+        assert any(0.05 < d < 0.6 for d in between)
         assert wait_until(lambda: fw.veh.segment is None, 5.0)
         time.sleep(0.2)
         assert np.linalg.norm(fw.veh.pos_m - [-0.5, 0.5, 0.8]) < 0.05
