@@ -100,8 +100,22 @@ def fox_splits(tmp: Path) -> Path:
 OLD_CPU = {"occ_box": None, "rays_per_batch": 1024, "occ_update_fraction": 0.125}
 
 
+def parse_params(items: list[str]) -> dict:
+    """``key=value`` overrides of the preset (values parsed as Python literals when they parse)."""
+    import ast
+
+    out = {}
+    for it in items:
+        k, _, v = it.partition("=")
+        try:
+            out[k.strip()] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k.strip()] = v
+    return out
+
+
 def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_every_s: float,
-               camera_opt: str = "SO3xR3", baseline: bool = False) -> dict:
+               camera_opt: str = "SO3xR3", baseline: bool = False, overrides: dict | None = None) -> dict:
     """Train the cpu preset for ``minutes`` and evaluate held-out PSNR every ``eval_every_s``."""
     from n3dr.evaluate.metrics import psnr
     from n3dr.nerf.config import NerfConfig
@@ -114,6 +128,8 @@ def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_e
     params = resolve_params(cfg)
     if baseline:
         params = params.with_(**OLD_CPU)
+    if overrides:
+        params = params.with_(**overrides)
     splits = load_dataset_dir(dataset, params.max_width_px)
     assert splits.test is not None
     curve: list[dict] = []
@@ -155,6 +171,7 @@ def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_e
           f"({summary['it_per_s']:.2f} it/s, {summary['samples_per_s']:,.0f} samples/s), held-out poses refined: "
           + ", ".join(f"{k} {v:.3f}" for k, v in m.items()), flush=True)
     return {"curve": curve, "final": m, "train": summary, "sampler": sampler, "minutes": minutes,
+            "overrides": overrides or {}, "camera_opt": camera_opt,
             "load_before": la, "load_after": load(), "n_train": len(splits.train), "n_test": len(splits.test),
             "image_hw": [splits.train.height, splits.train.width]}
 
@@ -168,9 +185,14 @@ def main() -> int:
     ap.add_argument("--minutes", type=float, help="training minutes per run (default 9, quick 1.5)")
     ap.add_argument("--sampler", choices=["proposal", "occupancy", "both"], default="occupancy")
     ap.add_argument("--n-train", type=int, default=100, help="simulated training views")
+    ap.add_argument("--sim-scene", default="spot", help="simulated object (default spot)")
+    ap.add_argument("--environment", choices=["sky", "room"], default="sky",
+                    help="sky: object alone before a smooth backdrop (default); room: the virtual lab")
     ap.add_argument("--skip-field", action="store_true")
     ap.add_argument("--baseline", action="store_true", help="train the cpu preset as it was before the speed-up")
     ap.add_argument("--dataset", type=Path, help="use this simulated dataset folder instead of rendering one")
+    ap.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="override a preset parameter (repeatable)")
+    ap.add_argument("--camera-opt", default="SO3xR3", choices=["off", "SO3xR3", "SE3"])
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     res: dict = {"threads": args.threads, "torch": torch.__version__, "cpus": os.cpu_count(),
@@ -188,7 +210,13 @@ def main() -> int:
             from n3dr.sim.dataset import render_nerf_dataset
 
             t = time.perf_counter()
-            sim = render_nerf_dataset(tmp / "sim", scene="printed", n_train=args.n_train, n_test=10)
+            # the studio setting of the goal: the object alone before a smooth backdrop, cameras at
+            # 0.6–0.72 m, 3×3 supersampled pixels (``--environment room``: the lab, printed block, 1 m)
+            if args.environment == "sky":
+                sim = render_nerf_dataset(tmp / "sim", scene=args.sim_scene, n_train=args.n_train, n_test=10,
+                                          radius_m=0.6, environment="sky", supersample=3)
+            else:
+                sim = render_nerf_dataset(tmp / "sim", scene=args.sim_scene, n_train=args.n_train, n_test=10)
             print(f"simulated dataset: {args.n_train} + 10 views in {time.perf_counter() - t:.0f}s", flush=True)
             scenes.append(("sim", sim))
         if args.scene in ("fox", "both"):
@@ -196,7 +224,8 @@ def main() -> int:
         for name, path in scenes:
             for s in samplers:
                 res[f"psnr_{name}_{s}"] = psnr_curve(path, minutes, s, args.threads,
-                                                     eval_every_s=minutes * 60 / 4, baseline=args.baseline)
+                                                     eval_every_s=minutes * 60 / 4, baseline=args.baseline,
+                                                     camera_opt=args.camera_opt, overrides=parse_params(args.param))
     if args.json:
         args.json.write_text(json.dumps(res, indent=2, default=float))
         print(f"wrote {args.json}")

@@ -102,7 +102,7 @@ class HashEncoding(nn.Module):
         v = torch.stack([base, base + 1], dim=-1)
         w = torch.stack([1.0 - frac, frac], dim=-1)
         wx, wy, wz = w[:, :, 0], w[:, :, 1], w[:, :, 2]
-        wts = (wz[:, :, :, None, None] * wy[:, :, None, :, None] * wx[:, :, None, None, :]).reshape(N, -1, 8)
+        wts = (wz[:, :, :, None, None] * wy[:, :, None, :, None] * wx[:, :, None, None, :]).reshape(N, self.n_levels, 8)
         nd = self.n_dense
         parts = []
         if nd > 0:
@@ -118,9 +118,22 @@ class HashEncoding(nn.Module):
         idx = (parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)) + self.offsets[None, :, None]
         return idx, wts
 
-    def forward(self, x: Tensor) -> Tensor:
-        """Encode points x (N, 3) in [0, 1]^3 → features (N, 2 L), levels coarse to fine."""
+    def forward(self, x: Tensor, use_kernel: bool | None = None) -> Tensor:
+        """Encode points x (N, 3) in [0, 1]^3 → features (N, 2 L), levels coarse to fine.
+
+        On the CPU the compiled kernel (:mod:`n3dr.nerf.cpu_kernels`) computes the same thing
+        when it is available (``use_kernel=None``: whenever it is; False forces pure torch).
+        """
         x = x.float()
+        if x.shape[0] == 0:  # e.g. a chunk of rays that all miss the occupied cells
+            return x.new_zeros((0, 2 * self.n_levels)) + 0.0 * self.table.sum()
+        if use_kernel is not False and x.device.type == "cpu" and self.table.dtype == torch.float32:
+            from n3dr.nerf.cpu_kernels import HashEncodeCPU, hashgrid_ext
+
+            if hashgrid_ext() is not None:
+                return HashEncodeCPU.apply(x, self.table, self.res, self.level_weights, self.n_dense, self.table_size)
+            if use_kernel:
+                raise RuntimeError("the CPU hash-grid kernel is unavailable")
         idx, w = self.corner_indices_and_weights(x)
         table_c = torch.view_as_complex(self.table)  # (L T,) complex64: one 8-byte element per vertex
         # index_select's backward is index_add_ (fast); advanced indexing would use index_put_

@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import torch
@@ -136,6 +137,8 @@ class NerfModel(nn.Module):
             if hit is not None:
                 occ = occ & hit[:, None]
             t0, t1, valid = compact_occupied(cand, occ, p.occ_max_samples)
+            if train and p.occ_ert_transmittance > 0.0:
+                valid = self._early_termination(o, d, t0, t1, valid, p.occ_ert_transmittance)
         S = t0.shape[1]
         mid = 0.5 * (t0 + t1)
         x = (o[:, None, :] + d[:, None, :] * mid[..., None]).reshape(-1, 3)
@@ -161,6 +164,24 @@ class NerfModel(nn.Module):
             prop_edges=prop_edges, prop_weights=prop_weights,
             n_samples=int(valid.sum()) if valid is not None else R * S,
         )
+
+    @torch.no_grad()
+    def _early_termination(self, o: Tensor, d: Tensor, t0: Tensor, t1: Tensor, valid: Tensor,
+                           min_transmittance: float) -> Tensor:
+        """Drop samples behind the point where a ray's transmittance falls below ``min_transmittance``.
+
+        A density-only pass (no gradient) over the candidate samples (R, K); the samples it drops
+        would get weights < ``min_transmittance`` and cost a full forward and backward pass each.
+        """
+        R, K = valid.shape
+        mid = 0.5 * (t0 + t1)
+        x = (o.detach()[:, None, :] + d.detach()[:, None, :] * mid[..., None]).reshape(-1, 3)
+        vf = valid.reshape(-1)
+        dens = torch.zeros(R * K, device=o.device)
+        dens[vf] = self.field.density(x[vf]).float()
+        sd = dens.reshape(R, K) * (t1 - t0)
+        before = torch.cumsum(sd, dim=-1) - sd  # optical depth before each sample
+        return valid & (before < -math.log(min_transmittance))
 
     def _background(self, d: Tensor, rgb: Tensor, weights: Tensor) -> Tensor:
         kind = self.params.background

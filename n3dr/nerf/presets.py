@@ -44,6 +44,7 @@ class NerfParams:
     occ_update_fraction: float = 0.25
     occ_warmup_iters: int = 64
     occ_box: float | None = None  # occupancy sampler: sample only inside ‖x‖∞ ≤ occ_box (None: whole ray)
+    occ_ert_transmittance: float = 0.0  # occupancy sampler, training: drop samples once T < this (0: off)
     # scene
     camera_distance: float = 2.0
     near: float = 0.05
@@ -61,6 +62,7 @@ class NerfParams:
     camera_lr_decay_progress: float = 0.167
     camera_prior_trans: float = 1e-2
     camera_prior_rot: float = 1e-3
+    camera_opt_every: int = 1  # pose gradients every k-th step (they cost about half a CPU step)
     interlevel_weight: float = 1.0
     distortion_weight: float = 0.002
     c2f_start_levels: float | None = None

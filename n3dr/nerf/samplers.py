@@ -179,23 +179,36 @@ def box_edges(o: Tensor, d: Tensor, half: float, n: int, near: float, *, jitter:
     return tn[:, None] + (tf - tn)[:, None] * u, hit
 
 
-def compact_occupied(edges: Tensor, occupied: Tensor, max_samples: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Keep the first ``max_samples`` occupied intervals of each ray.
+def compact_occupied(edges: Tensor, occupied: Tensor, max_samples: int, *, spread: bool = True) -> tuple[Tensor, Tensor, Tensor]:
+    """Keep at most ``max_samples`` occupied intervals of each ray.
 
     edges (R, S+1), occupied (R, S) bool → t0, t1 (R, K) and valid (R, K) bool, with K ≤
     max_samples the largest count kept on any ray; unused slots are zero-length at the far end.
+    A ray with more occupied intervals than ``max_samples`` keeps, with ``spread``, every s-th
+    one (s = ceil(occupied / max_samples)) stretched over s intervals, so its samples still span
+    the whole occupied stretch (early in training nearly every cell is occupied); without
+    ``spread`` it keeps the first ``max_samples``.
     """
     R, S = occupied.shape
     rank = torch.cumsum(occupied.long(), dim=-1)
-    keep = occupied & (rank <= max_samples)
+    if spread:
+        n_occ = rank[:, -1:] if S else torch.zeros(R, 1, dtype=torch.long, device=edges.device)
+        stride = torch.clamp((n_occ + max_samples - 1) // max_samples, min=1)  # (R, 1)
+        keep = occupied & ((rank - 1) % stride == 0)
+        slot_all = (rank - 1) // stride
+    else:
+        stride = torch.ones(R, 1, dtype=torch.long, device=edges.device)
+        keep = occupied & (rank <= max_samples)
+        slot_all = rank - 1
     K = max(int(keep.sum(dim=-1).max()) if R else 0, 1)
     far = edges[:, -1:].expand(R, K)
     t0 = far.clone()
     t1 = far.clone()
     valid = torch.zeros(R, K, dtype=torch.bool, device=edges.device)
     rr, ss = torch.nonzero(keep, as_tuple=True)
-    slot = rank[rr, ss] - 1
-    t0[rr, slot] = edges[rr, ss]
-    t1[rr, slot] = edges[rr, ss + 1]
+    slot = slot_all[rr, ss]
+    a, b = edges[rr, ss], edges[rr, ss + 1]
+    t0[rr, slot] = a
+    t1[rr, slot] = torch.minimum(a + (b - a) * stride[rr, 0].to(edges.dtype), edges[rr, -1])
     valid[rr, slot] = True
     return t0, t1, valid

@@ -275,14 +275,18 @@ class Trainer:
         img, v, u = self.sample_batch(p.rays_per_batch)
         target = self.data.images[img, v, u].float() / 255.0
         cam_opt = self.model.camera_opt if self.model.camera_opt.mode != "off" else None
+        # pose gradients flow through every sample position (about half the step's cost on the
+        # CPU): take them every ``camera_opt_every`` steps; other steps use the refined poses as is
+        cam_grad = cam_opt is not None and self.step % max(p.camera_opt_every, 1) == 0
         n_every = round(1 + (p.prop_update_every_max - 1) * min(prog / p.prop_update_ramp_progress, 1.0))
         update_props = self.step % max(n_every, 1) == 0
         with torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.use_amp):
-            o, d = self.data.rays.rays(img, v, u, cam_opt)
+            with torch.set_grad_enabled(cam_grad):
+                o, d = self.data.rays.rays(img, v, u, cam_opt)
             out = self.model.render_rays(o, d, img, progress=prog, train=True, generator=self.dev_gen,
                                          update_props=update_props)
             terms = self.model.losses(out, target, with_interlevel=update_props)
-            if cam_opt is not None:
+            if cam_grad:
                 terms["camera_prior"] = cam_opt.prior_loss(p.camera_prior_trans, p.camera_prior_rot)
             loss = sum(terms.values())
         if not torch.isfinite(loss):

@@ -190,10 +190,51 @@ def _nerf_views(n: int, radius_m: float, alt_range: tuple[float, float], center:
     return out
 
 
+def sky_rgb(dirs_world: np.ndarray) -> np.ndarray:
+    """A smooth direction-dependent environment (N, 3) unit world directions → (N, 3) RGB 0..255.
+
+    Brighter and bluer towards the zenith, warmer towards +x, a little green towards +y: low
+    frequency only (a degree-2 polynomial of the direction), like a studio backdrop.
+    """
+    d = np.asarray(dirs_world, np.float32)
+    x, y, z = d[:, 0:1], d[:, 1:2], d[:, 2:3]
+    rgb = (0.55 + z * np.array([0.10, 0.16, 0.26], np.float32) + x * np.array([0.12, 0.05, -0.06], np.float32)
+           + y * np.array([-0.04, 0.08, 0.02], np.float32) + (x * y) * np.array([0.05, -0.04, 0.03], np.float32))
+    return np.clip(rgb, 0.0, 1.0) * 255.0
+
+
+def _render_view(renderer: Renderer, T: np.ndarray, K: CameraIntrinsics, supersample: int,
+                 sky: bool) -> tuple[np.ndarray, np.ndarray]:
+    """Render ``T`` through ``renderer`` (built for K scaled by ``supersample``) and box-filter it back to K.
+
+    Returns linear RGB (H, W, 3) float32 0..255 and the object coverage (H, W) float32 in [0, 1].
+    Pixels that hit nothing get :func:`sky_rgb` when ``sky`` is set (else black).
+    """
+    res = renderer.render(T)
+    rgb = res.rgb
+    if sky:
+        miss = ~np.isfinite(res.depth_m)
+        if miss.any():
+            Ks = renderer.intrinsics
+            vv, uu = np.nonzero(miss)
+            d_cam = np.stack([(uu + 0.5 - Ks.cx) / Ks.fx, (vv + 0.5 - Ks.cy) / Ks.fy, np.ones(uu.shape)], axis=-1)
+            d_w = d_cam @ np.asarray(T[:3, :3]).T
+            d_w /= np.linalg.norm(d_w, axis=1, keepdims=True)
+            rgb = rgb.copy()
+            rgb[vv, uu] = sky_rgb(d_w)
+    cover = res.object_mask.astype(np.float32)
+    s = int(supersample)
+    if s > 1:
+        H, W = K.height, K.width
+        rgb = rgb.reshape(H, s, W, s, 3).mean(axis=(1, 3))
+        cover = cover.reshape(H, s, W, s).mean(axis=(1, 3))
+    return rgb.astype(np.float32), cover
+
+
 def render_nerf_dataset(out_dir: Path, *, scene: str = "printed", n_train: int = 100,
                         n_test: int = 10, width_px: int = 324, height_px: int = 244, camera_mode: str = "rgb",
                         seed: int = 0, radius_m: float = 1.0, altitude_range_m: tuple[float, float] = (0.7, 1.4),
-                        noise_std: float = 0.0) -> Path:
+                        noise_std: float = 0.0, environment: str = "room", supersample: int = 1) -> Path:
     """A nerfstudio-style dataset at ``out_dir``.
 
     ``images/train_XXXX.png`` / ``images/test_XXXX.png``, ``masks/<same>.png`` (255 = object),
@@ -202,37 +243,52 @@ def render_nerf_dataset(out_dir: Path, *, scene: str = "printed", n_train: int =
     frame with ``file_path``, ``mask_path`` and ``transform_matrix``; extra keys
     ``object_center_m`` and ``object_bbox_m``. Plus ``object.ply`` and ``object_mesh.ply``.
     Cameras look at the object centre (full look-at, not yaw-only).
+
+    ``environment``: ``"room"`` (the lab: floor, walls, pedestal) or ``"sky"`` (the object alone
+    in front of the smooth :func:`sky_rgb` backdrop — the NeRF benchmark's studio setting).
+    ``supersample``: render s×s rays per pixel and average them (a pixel integrates its area, as
+    a real sensor does; 1 = one ray through each pixel centre, aliased on fine texture).
     """
     from rich.progress import Progress
 
     from n3dr.session import atomic_write_image, atomic_write_json
+    from n3dr.sim.scenes import Scene
 
     if camera_mode not in ("bw", "rgb"):
         raise SimError(f"camera_mode must be bw or rgb, not {camera_mode!r}")
     if n_train < 1 or n_test < 0:
         raise SimError("n_train must be >= 1 and n_test >= 0")
+    if environment not in ("room", "sky"):
+        raise SimError(f"environment must be room or sky, not {environment!r}")
+    if not 1 <= int(supersample) <= 8:
+        raise SimError(f"supersample must be 1..8, not {supersample}")
     out_dir = Path(out_dir)
     (out_dir / "images").mkdir(parents=True, exist_ok=True)
     (out_dir / "masks").mkdir(parents=True, exist_ok=True)
     sc = load_scene(scene, seed)
+    if environment == "sky":
+        sc = Scene(name=sc.name, parts=list(sc.object_parts), center_m=sc.center_m, object_bbox_m=sc.object_bbox_m)
     K = default_intrinsics(width_px, height_px)
-    renderer = Renderer(sc, K, nthreads=0)
+    s = int(supersample)
+    Ks = CameraIntrinsics(K.width * s, K.height * s, K.fx * s, K.fy * s, K.cx * s, K.cy * s)
+    renderer = Renderer(sc, Ks, nthreads=0)
     rng = np.random.default_rng(seed)
     rings = max(1, min(4, n_train // 8))
     train = _nerf_views(n_train, radius_m, altitude_range_m, sc.center_m, offset=0.0, rng=rng, rings=rings)
     test = _nerf_views(n_test, radius_m, altitude_range_m, sc.center_m, offset=0.5, rng=rng, rings=max(1, rings - 1)) if n_test else []
     write_object_truth(out_dir, scene, seed=seed)
-    extra = {"object_center_m": sc.center_m.tolist(), "object_bbox_m": sc.object_bbox_m.tolist(), "scene": scene}
+    extra = {"object_center_m": sc.center_m.tolist(), "object_bbox_m": sc.object_bbox_m.tolist(), "scene": scene,
+             "environment": environment, "supersample": s}
     with Progress(transient=True) as prog:
         task = prog.add_task("rendering NeRF views", total=len(train) + len(test))
         for split, poses in (("train", train), ("test", test)):
             frames = []
             for i, T in enumerate(poses):
-                res = renderer.render(T)
-                img = apply_sensor(res.rgb, mode=camera_mode, rng=rng, noise_std=noise_std)
+                rgb, cover = _render_view(renderer, T, K, s, environment == "sky")
+                img = apply_sensor(rgb, mode=camera_mode, rng=rng, noise_std=noise_std)
                 name = f"{split}_{i:04d}.png"
                 atomic_write_image(out_dir / "images" / name, _to_bgr_or_grey(img))
-                atomic_write_image(out_dir / "masks" / name, (res.object_mask * 255).astype(np.uint8))
+                atomic_write_image(out_dir / "masks" / name, ((cover >= 0.5) * 255).astype(np.uint8))
                 frames.append({"file_path": f"images/{name}", "mask_path": f"masks/{name}",
                                "transform_matrix": opencv_to_opengl(T).tolist()})
                 prog.advance(task)
@@ -263,6 +319,8 @@ def main(argv: list[str] | None = None) -> int:
     n.add_argument("--n-test", type=int, default=10)
     n.add_argument("--radius-m", type=float, default=1.0)
     n.add_argument("--camera", dest="camera_mode", default="rgb", choices=["bw", "rgb"])
+    n.add_argument("--environment", default="room", choices=["room", "sky"])
+    n.add_argument("--supersample", type=int, default=1)
     for p in (c, n):
         p.add_argument("--scene", default="printed")
         p.add_argument("--width", dest="width_px", type=int, default=324)

@@ -98,10 +98,26 @@ def test_pdf_sampling_concentrates_on_heavy_bin():
 def test_compact_occupied_by_hand():
     edges = torch.tensor([[0.0, 1.0, 2.0, 3.0, 4.0], [0.0, 1.0, 2.0, 3.0, 4.0]])
     occ = torch.tensor([[False, True, True, True], [True, False, False, False]])
-    t0, t1, valid = compact_occupied(edges, occ, max_samples=2)
+    t0, t1, valid = compact_occupied(edges, occ, max_samples=2, spread=False)
     torch.testing.assert_close(t0, torch.tensor([[1.0, 2.0], [0.0, 4.0]]))
     torch.testing.assert_close(t1, torch.tensor([[2.0, 3.0], [1.0, 4.0]]))
     assert valid.tolist() == [[True, True], [True, False]]
+    # spread: 3 occupied > 2 kept → every 2nd one, stretched over 2 intervals (clipped at the far end)
+    t0, t1, valid = compact_occupied(edges, occ, max_samples=2)
+    torch.testing.assert_close(t0, torch.tensor([[1.0, 3.0], [0.0, 4.0]]))
+    torch.testing.assert_close(t1, torch.tensor([[3.0, 4.0], [1.0, 4.0]]))
+    assert valid.tolist() == [[True, True], [True, False]]
+
+
+def test_compact_occupied_spread_covers_the_whole_stretch():
+    edges = torch.linspace(0.0, 10.0, 101)[None, :]
+    occ = torch.ones(1, 100, dtype=torch.bool)
+    t0, t1, valid = compact_occupied(edges, occ, max_samples=16)
+    # stride ceil(100 / 16) = 7: 15 samples whose intervals tile [0, 10] without gaps
+    assert int(valid.sum()) == 15
+    torch.testing.assert_close(t0[0, 0], torch.tensor(0.0))
+    torch.testing.assert_close(t1[0, 14], torch.tensor(10.0))
+    torch.testing.assert_close(t0[0, 1:15], t1[0, :14])
 
 
 def test_occupancy_grid_finds_a_ball():

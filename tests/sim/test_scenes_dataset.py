@@ -193,3 +193,29 @@ def test_motion_blur_follows_the_velocity_and_exposure_gain():
     assert gx(blurred) / gx(sharp) < 0.8 * gy(blurred) / gy(sharp)
     bright = apply_sensor(rgb, mode="bw", rng=None, exposure_gain=1.5)
     assert bright.mean() > 1.3 * sharp.mean()
+
+
+def test_render_nerf_dataset_sky_and_supersampling(tmp_path):
+    from n3dr.sim.dataset import sky_rgb
+
+    kw = dict(scene="spot", n_train=2, n_test=0, width_px=96, height_px=72, radius_m=0.6, environment="sky", seed=3)
+    s1 = render_nerf_dataset(tmp_path / "s1", supersample=1, **kw)
+    s3 = render_nerf_dataset(tmp_path / "s3", supersample=3, **kw)
+    tr = json.loads((s3 / "transforms.json").read_text())
+    assert tr["environment"] == "sky" and tr["supersample"] == 3 and tr["w"] == 96
+    f = tr["frames"][0]
+    a = cv2.imread(str(s1 / f["file_path"]))[..., ::-1].astype(np.float32)
+    b = cv2.imread(str(s3 / f["file_path"]))[..., ::-1].astype(np.float32)
+    mask = cv2.imread(str(s3 / f["mask_path"]), cv2.IMREAD_GRAYSCALE) > 0
+    assert 0.05 < mask.mean() < 0.6  # the object alone, seen from 0.6–0.72 m
+    # background: no room, the backdrop; the top-left corner pixel's ray direction gives its colour
+    K = default_intrinsics(96, 72)
+    T = opencv_to_opengl(np.array(f["transform_matrix"]))
+    d = T[:3, :3] @ np.array([(0.5 - K.cx) / K.fx, (0.5 - K.cy) / K.fy, 1.0])
+    np.testing.assert_allclose(a[0, 0], sky_rgb((d / np.linalg.norm(d))[None])[0], atol=1.0)
+    # supersampling averages the pixel area: same picture (means within 2 grey levels), less aliasing
+    assert abs(a.mean() - b.mean()) < 2.0
+    lap = lambda im: cv2.Laplacian(im.mean(-1), cv2.CV_32F).var()  # noqa: E731 - high-frequency energy
+    assert lap(b) < 0.9 * lap(a)
+    with pytest.raises(SimError):
+        render_nerf_dataset(tmp_path / "bad", environment="moon", n_train=1, n_test=0)
