@@ -70,16 +70,27 @@ def field_throughput(naive: bool, params, n_points: int, reps: int) -> float:
 
 
 def bench_field(quick: bool) -> dict:
+    from n3dr.nerf.cpu_kernels import hashgrid_ext
+
     out = {}
     configs = [("cpu", CPU)] if quick else [("cpu", CPU), ("gpu-sized", GPU)]
+    kernel = hashgrid_ext() is not None
     for name, p in configs:
         la = load()
         ours = field_throughput(False, p, 32768, 3 if quick else 5)
+        os.environ["N3DR_NERF_KERNELS"] = "torch"
+        try:
+            torch_only = field_throughput(False, p, 32768, 3 if quick else 5)
+        finally:
+            os.environ.pop("N3DR_NERF_KERNELS", None)
         naive = field_throughput(True, p, 32768, 2 if quick else 3)
-        out[name] = {"ours_samples_per_s": ours, "naive_samples_per_s": naive, "speedup": ours / naive,
-                     "levels": p.n_levels, "log2_table": p.log2_table_size, "load_before": la, "load_after": load()}
-        print(f"field [{name}: L{p.n_levels} T=2^{p.log2_table_size}] ours {ours:,.0f} samples/s, "
-              f"naive {naive:,.0f} samples/s → {ours / naive:.2f}x (load {la:.1f}→{load():.1f})", flush=True)
+        out[name] = {"ours_samples_per_s": ours, "ours_pure_torch_samples_per_s": torch_only,
+                     "naive_samples_per_s": naive, "speedup": ours / naive, "speedup_pure_torch": torch_only / naive,
+                     "cpu_kernel": kernel, "levels": p.n_levels, "log2_table": p.log2_table_size,
+                     "load_before": la, "load_after": load()}
+        print(f"field [{name}: L{p.n_levels} T=2^{p.log2_table_size}] ours {ours:,.0f} samples/s "
+              f"({'CPU kernel' if kernel else 'no kernel'}), ours in pure torch {torch_only:,.0f}, naive {naive:,.0f} "
+              f"→ {ours / naive:.2f}x ({torch_only / naive:.2f}x pure torch) (load {la:.1f}→{load():.1f})", flush=True)
     return out
 
 
@@ -95,9 +106,11 @@ def fox_splits(tmp: Path) -> Path:
     return tmp
 
 
-# the cpu preset before the speed-up (issue #6 follow-up): whole-ray candidates, 1024 rays,
-# 1/8 of the occupancy cells re-estimated per update; compare with ``--baseline``
-OLD_CPU = {"occ_box": None, "rays_per_batch": 1024, "occ_update_fraction": 0.125}
+# the cpu preset as it was before the CPU kernel (issue #6, second pass): pure-torch encoding
+# (set through N3DR_NERF_KERNELS=torch), the first 48 occupied candidates of a ray, a near-empty
+# initial density, 768 rays, pose gradients every step at 10x the learning rate
+OLD_CPU = {"occ_spread": False, "average_init_density": 0.01, "rays_per_batch": 768, "camera_lr": 1e-3,
+           "camera_lr_final": 1e-4, "camera_opt_every": 1}
 
 
 def parse_params(items: list[str]) -> dict:
@@ -128,6 +141,9 @@ def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_e
     params = resolve_params(cfg)
     if baseline:
         params = params.with_(**OLD_CPU)
+        os.environ["N3DR_NERF_KERNELS"] = "torch"
+    else:
+        os.environ.pop("N3DR_NERF_KERNELS", None)
     if overrides:
         params = params.with_(**overrides)
     splits = load_dataset_dir(dataset, params.max_width_px)
@@ -189,7 +205,7 @@ def main() -> int:
     ap.add_argument("--environment", choices=["sky", "room"], default="sky",
                     help="sky: object alone before a smooth backdrop (default); room: the virtual lab")
     ap.add_argument("--skip-field", action="store_true")
-    ap.add_argument("--baseline", action="store_true", help="train the cpu preset as it was before the speed-up")
+    ap.add_argument("--baseline", action="store_true", help="train the cpu preset as it was before the CPU kernel (pure torch)")
     ap.add_argument("--dataset", type=Path, help="use this simulated dataset folder instead of rendering one")
     ap.add_argument("--param", action="append", default=[], metavar="KEY=VALUE", help="override a preset parameter (repeatable)")
     ap.add_argument("--camera-opt", default="SO3xR3", choices=["off", "SO3xR3", "SE3"])

@@ -136,7 +136,7 @@ class NerfModel(nn.Module):
             occ = self.occupancy.query(x.reshape(-1, 3)).reshape(R, -1)
             if hit is not None:
                 occ = occ & hit[:, None]
-            t0, t1, valid = compact_occupied(cand, occ, p.occ_max_samples)
+            t0, t1, valid = compact_occupied(cand, occ, p.occ_max_samples, spread=p.occ_spread)
             if train and p.occ_ert_transmittance > 0.0:
                 valid = self._early_termination(o, d, t0, t1, valid, p.occ_ert_transmittance)
         S = t0.shape[1]

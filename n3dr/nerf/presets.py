@@ -44,6 +44,7 @@ class NerfParams:
     occ_update_fraction: float = 0.25
     occ_warmup_iters: int = 64
     occ_box: float | None = None  # occupancy sampler: sample only inside ‖x‖∞ ≤ occ_box (None: whole ray)
+    occ_spread: bool = True  # occupancy sampler: rays with too many occupied cells keep every s-th (else the first)
     occ_ert_transmittance: float = 0.0  # occupancy sampler, training: drop samples once T < this (0: off)
     # scene
     camera_distance: float = 2.0
@@ -100,8 +101,10 @@ CPU = NerfParams(
     prop_n_levels=5, prop_log2_table_size=15, prop_max_res=(64, 128),
     occ_res=96, occ_candidates=192, occ_max_samples=48, occ_update_every=16,
     occ_update_fraction=0.03, occ_warmup_iters=48, occ_box=1.0,
-    rays_per_batch=768, max_iters=100000, max_minutes=9.0,
-    lr_decay_progress=1.0, camera_lr_decay_progress=0.5,
+    average_init_density=1.0,
+    rays_per_batch=1536, max_iters=100000, max_minutes=9.0,
+    lr_decay_progress=1.0, camera_lr=3e-4, camera_lr_final=3e-5, camera_lr_decay_progress=0.5,
+    camera_opt_every=4, occ_ert_transmittance=1e-3,
     c2f_start_levels=4.0, c2f_end_progress=0.3,
     eval_chunk=1 << 13, checkpoint_every_iters=500, test_pose_refine_iters=60,
     max_width_px=324,
