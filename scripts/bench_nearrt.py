@@ -62,7 +62,10 @@ def run_size(n_images: int, args: argparse.Namespace, cfg: Any) -> dict[str, Any
     from n3dr.nearrt.replay import frames_from_session, replay
     from n3dr.session import Session
 
-    sections = max(1, round(n_images / args.merge_images))
+    # The two UAVs start opposite each other, so with an even number of sections they
+    # change sections together: one merge per section boundary of n_images/sections images
+    # (an odd number makes them change at different times: merges of half that size).
+    sections = 2 * max(1, round(n_images / (2 * args.merge_images)))
     capture = _capture(Path(args.cache), n_images, sections, args.seed)
     source = frames_from_session(Session.open(capture))
     out = Path(tempfile.mkdtemp(prefix=f"bench_nearrt_{n_images}_", dir=args.cache))
@@ -101,7 +104,8 @@ def run_size(n_images: int, args: argparse.Namespace, cfg: Any) -> dict[str, Any
     print(f"  per-frame latency p50 {stats.get('frame_latency_p50_s')} s, max {stats.get('frame_latency_max_s')} s; "
           f"worker job time {stats['timings_s']}; owner calls (wall, queue incl.) {stats.get('owner_calls_s')}", flush=True)
     for m in merges:
-        print(f"  merge {m['iteration']}: {m['trigger']}, {m['n_images']} images, latency {m['latency_s']:.2f} s, "
+        print(f"  merge {m['iteration']}: {m['trigger']}, {m['n_images']} images, {m['num_reg']}/{m['num_images']} registered, "
+              f"latency {m['latency_s']:.2f} s (trigger after {m.get('trigger_delay_s', 0.0):.2f} s), "
               f"merge step {m['merge_s']:.2f} s, resolved {m['resolved_from_scratch']} {m['reason']}", flush=True)
     sp = [s["scratch_s"] / max(s["stream_latency_s"], 1e-9) for s in scratch]
     res = {
@@ -127,8 +131,9 @@ def run_size(n_images: int, args: argparse.Namespace, cfg: Any) -> dict[str, Any
         "owner_calls_max_s": stats.get("owner_calls_max_s"),
         "frame_latency_p50_s": stats.get("frame_latency_p50_s"),
         "frame_latency_max_s": stats.get("frame_latency_max_s"),
-        "merge_detail": [{k: m[k] for k in ("iteration", "trigger", "n_images", "num_reg", "latency_s", "merge_s",
-                                            "resolved_from_scratch", "reason")} for m in merges],
+        "merge_detail": [{k: m.get(k) for k in ("iteration", "trigger", "n_images", "num_images", "num_reg", "latency_s",
+                                                "trigger_delay_s", "merge_s", "resolved_from_scratch", "reason")}
+                         for m in merges],
         "worker_restarts": stats["worker_restarts"],
         "errors": stats["errors"],
     }

@@ -184,7 +184,8 @@ def psnr_curve(dataset: Path, minutes: float, sampler: str, threads: int, eval_e
         final = evaluate_heldout(tr, splits.test, Path(run) / "renders", lpips_net="alex")
     m = final["mean"]
     print(f"  {dataset.name} [{sampler}] final after {summary['elapsed_s']:.0f}s, {summary['steps']} steps "
-          f"({summary['it_per_s']:.2f} it/s, {summary['samples_per_s']:,.0f} samples/s), held-out poses refined: "
+          f"({summary['it_per_s']:.2f} it/s, {summary['samples_per_s']:,.0f} samples/s), "
+          f"held-out poses {'refined' if final['test_poses_refined'] else 'as given'}: "
           + ", ".join(f"{k} {v:.3f}" for k, v in m.items()), flush=True)
     return {"curve": curve, "final": m, "train": summary, "sampler": sampler, "minutes": minutes,
             "overrides": overrides or {}, "camera_opt": camera_opt,

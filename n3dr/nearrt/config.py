@@ -40,13 +40,20 @@ class SfmConfig(Section):
     """Streaming incremental SfM on a process pool (pycolmap)."""
 
     workers: int = Field(4, ge=1, le=64, description="Feature-extraction/matching worker processes.")
+    sift_backend: Literal["opencv", "colmap"] = Field(
+        "opencv",
+        description="SIFT implementation: opencv (cv2.SIFT, ~35 ms per 324x244 frame) or colmap (pycolmap CPU SIFT, ~200 ms).",
+    )
+    sift_contrast_threshold: float = Field(
+        0.02, gt=0.0, description="OpenCV SIFT contrast threshold (opencv backend; OpenCV default 0.04)."
+    )
     max_image_size_px: int = Field(640, ge=64, description="Longest image side fed to SIFT.")
     max_num_features: int = Field(1024, ge=64, description="SIFT features kept per image.")
     sift_first_octave: int = Field(
-        -1, ge=-1, le=2, description="SIFT first octave (-1 upsamples 2x: more features on ~320 px images)."
+        -1, ge=-1, le=2, description="colmap backend: SIFT first octave (-1 upsamples 2x: more features on ~320 px images; OpenCV always upsamples)."
     )
     sift_peak_threshold: float = Field(
-        0.004, gt=0.0, description="SIFT DoG peak threshold (COLMAP default 0.0067; lower finds more on low texture)."
+        0.004, gt=0.0, description="colmap backend: SIFT DoG peak threshold (COLMAP default 0.0067; lower finds more on low texture)."
     )
     min_features: int = Field(40, ge=8, description="Images with fewer SIFT features are skipped as featureless.")
     blank_std_max: float = Field(
@@ -55,6 +62,12 @@ class SfmConfig(Section):
     black_mean_max: float = Field(6.0, ge=0.0, description="Images whose mean grey level is below this are skipped as black.")
     match_neighbors: int = Field(6, ge=1, description="Nearest images by UAV position matched against each new image.")
     match_recent: int = Field(3, ge=0, description="Most recent images also matched against each new image.")
+    match_wide: int = Field(
+        2, ge=0, description="With priors: images also matched whose distance is closest to match_wide_distance_m (wide baselines)."
+    )
+    match_wide_distance_m: float = Field(
+        0.35, gt=0.0, description="Target distance of the wide-baseline match candidates, metres (0.35 m = 20 deg on a 1 m orbit)."
+    )
     match_recent_no_prior: int = Field(
         10, ge=1, description="Without a position prior: most recent images matched against a new image."
     )
@@ -71,6 +84,9 @@ class SfmConfig(Section):
     init_auto_min_tri_angle_deg: float = Field(
         12.0, gt=0.0, description="Bootstrap from any pair (no two-UAV front pair): minimum triangulation angle (COLMAP: 16)."
     )
+    init_max_attempts: int = Field(
+        8, ge=1, description="Bootstrap: two-view estimates tried per registration call while there is no model."
+    )
     abs_pose_min_num_inliers: int = Field(20, ge=6, description="Registration: minimum PnP inliers.")
     max_reg_trials: int = Field(4, ge=1, description="Registration attempts of one image before it is reported unregistered.")
     requeue_after_new_images: int = Field(
@@ -78,11 +94,28 @@ class SfmConfig(Section):
     )
     global_ba_max_refinements: int = Field(2, ge=1, description="Live model: rounds of retriangulation + global BA per refinement (COLMAP: 5).")
     global_ba_max_iterations: int = Field(50, ge=5, description="Live model: solver iterations of each global BA.")
+    global_ba_max_time_s: float = Field(
+        3.0, gt=0.0, description="Live model: solver time cap of each global BA round during capture, seconds."
+    )
+    final_ba_max_time_s: float = Field(
+        30.0, gt=0.0, description="End of capture: solver time cap of each round of the final global BA, seconds."
+    )
+    register_budget_s: float = Field(
+        0.5, gt=0.0,
+        description="Owner: time per registration call for images tried before (new images are always tried), seconds.",
+    )
     global_refine_growth: float = Field(
-        1.5, gt=1.0, description="Global bundle adjustment after a merge once the model has grown by this factor."
+        1.5, gt=1.0, description="Small models: global BA during registration each time the model has grown by this factor."
     )
     inline_global_max_images: int = Field(
-        40, ge=0, description="Up to this model size global BA runs as soon as the model has grown enough; beyond, after a merge."
+        40, ge=0, description="Up to this model size the owner runs global BA itself as the model grows; beyond, a refiner process on a snapshot."
+    )
+    refine_growth_fraction: float = Field(
+        0.05, gt=0.0,
+        description="Beyond inline_global_max_images: a global BA of a snapshot (refiner process) each time the model grew by this fraction.",
+    )
+    global_refine_min_new_images: int = Field(
+        5, ge=1, description="A snapshot global BA waits until at least this many images were registered since the last one."
     )
     idle_merge_s: float = Field(5.0, gt=0.0, description="Merge when no image has arrived for this long.")
     min_merge_images: int = Field(

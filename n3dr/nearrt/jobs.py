@@ -63,6 +63,10 @@ class FeatureSettings:
     min_features: int
     blank_std_max: float
     black_mean_max: float
+    backend: str = "opencv"
+    """SIFT implementation: ``opencv`` (cv2.SIFT) or ``colmap`` (pycolmap's CPU SIFT)."""
+    contrast_threshold: float = 0.02
+    """OpenCV SIFT contrast threshold (the ``opencv`` backend)."""
 
 
 @dataclass(frozen=True)
@@ -152,3 +156,22 @@ class MergeReport:
     reason: str
     elapsed_s: float
     registered: tuple[str, ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True)
+class RefineJob:
+    """Bundle-adjust the snapshot model in ``in_dir`` into ``out_dir`` (the refiner process; intrinsics fixed)."""
+
+    in_dir: str
+    out_dir: str
+    max_iterations: int
+    max_time_s: float
+
+
+@dataclass(frozen=True)
+class RefineResult:
+    out_dir: str
+    num_reg: int
+    mean_reproj_error_before_px: float
+    mean_reproj_error_after_px: float
+    elapsed_s: float

@@ -37,26 +37,28 @@ def match_descriptors(
     if n1 == 0 or n2 == 0:
         return np.zeros((0, 2), np.uint32)
     a = desc1.astype(np.float32)
-    b = desc2.astype(np.float32)
+    # desc2 padded with 16 zero rows: a power-of-two row stride of the (N1, N2) block
+    # (1024 features = 4 KiB rows) makes the GEMM and the column argmax 2-7x slower
+    # (cache-set aliasing); the pad columns are sliced off before any test.
+    b = np.zeros((n2 + 16, desc2.shape[1]), np.float32)
+    b[:n2] = desc2
     a /= np.maximum(np.linalg.norm(a, axis=1, keepdims=True), 1e-12)
     b /= np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
-    sim = a @ b.T  # (N1, N2) cosine similarity
+    sim = (a @ b.T)[:, :n2]  # (N1, N2) cosine similarity (a view with a padded stride)
     rows = np.arange(n1)
+    back = np.argmax(sim, axis=0) if cross_check else None  # (N2,) best of each desc2
+    best = np.argmax(sim, axis=1)  # (N1,)
+    s_best = sim[rows, best]
     if n2 >= 2:
-        top2 = np.argpartition(-sim, 1, axis=1)[:, :2]
-        s2 = np.take_along_axis(sim, top2, axis=1)
-        swap = s2[:, 1] > s2[:, 0]
-        best = np.where(swap, top2[:, 1], top2[:, 0])
-        s_best = np.where(swap, s2[:, 1], s2[:, 0])
-        s_second = np.where(swap, s2[:, 0], s2[:, 1])
+        # second best: mask the best in place (argmax + max on rows is ~5x cheaper than
+        # argpartition on a 1024x1024 block, and sim is not needed afterwards)
+        sim[rows, best] = -np.inf
+        s_second = sim.max(axis=1)
         ang_second = np.arccos(np.clip(s_second, -1.0, 1.0))
     else:
-        best = np.zeros(n1, dtype=np.int64)
-        s_best = sim[:, 0]
         ang_second = np.full(n1, np.pi)
     ang_best = np.arccos(np.clip(s_best, -1.0, 1.0))
     ok = (ang_best <= max_distance_rad) & (ang_best < max_ratio * ang_second)
-    if cross_check:
-        back = np.argmax(sim, axis=0)  # (N2,)
+    if back is not None:
         ok &= back[best] == rows
     return np.stack([rows[ok], best[ok]], axis=1).astype(np.uint32)

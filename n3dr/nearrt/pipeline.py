@@ -11,7 +11,9 @@
 Data flow per frame: a worker process extracts SIFT (preprocessed, checked) → the owner
 process writes it into the database → a worker matches it against its nearest images by
 UAV position plus the most recent ones and verifies the pairs → the owner writes the
-matches and registers every ready image (PnP, triangulation, local BA). Merges (a UAV
+matches and registers every ready image (PnP, triangulation, local BA); as the model
+grows, a refiner process bundle-adjusts snapshots of it and the owner adopts the
+result (global BA never holds the owner). Merges (a UAV
 left its section, or no image for ``idle_merge_s``) wait for their images, then the
 owner aligns the model to the UAV positions and writes ``sfm/<iteration>/``; each
 merge's latency (last image in → cloud out) goes to the journal as ``sfm_update``.
@@ -44,6 +46,8 @@ from n3dr.nearrt.jobs import (
     MatchResult,
     MatchSettings,
     MergeReport,
+    RefineJob,
+    RefineResult,
     RegisterReport,
 )
 from n3dr.nearrt.pool import ProcessPool, call_owner, call_sfm, owner_init, worker_init
@@ -94,6 +98,9 @@ class MergeOutcome:
     prior_error_median_m: float | None
     resolved_from_scratch: bool
     reason: str
+    trigger_delay_s: float = 0.0
+    """Part of ``latency_s`` before the trigger fired: from the last image in to the frame
+    that showed its UAV had left the section (one capture interval), or ``idle_merge_s``."""
 
 
 @dataclass
@@ -137,6 +144,7 @@ class SfmPipeline:
             retries=cfg.job_retries,
             name="sfm-owner",
         )
+        self.refiner = ProcessPool(1, initializer=worker_init, retries=cfg.job_retries, name="sfm-refiner")
         self.trigger = MergeTrigger(cfg.idle_merge_s, cfg.min_merge_images)
         self.skipped: list[dict[str, Any]] = []
         self.merges: list[MergeOutcome] = []
@@ -151,6 +159,8 @@ class SfmPipeline:
             min_features=cfg.min_features,
             blank_std_max=cfg.blank_std_max,
             black_mean_max=cfg.black_mean_max,
+            backend=cfg.sift_backend,
+            contrast_threshold=cfg.sift_contrast_threshold,
         )
         self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers)
         self._keys: set[str] = set()
@@ -163,11 +173,16 @@ class SfmPipeline:
         self._register_wake = asyncio.Event()
         self._slots = asyncio.Semaphore(cfg.max_pending_frames)
         self._merge_lock = asyncio.Lock()
-        self._merge_requests: asyncio.Queue[tuple[str, list[_Pending], asyncio.Future[MergeOutcome | None]]] = asyncio.Queue()
+        self._merge_requests: asyncio.Queue[tuple[str, list[_Pending], float, asyncio.Future[MergeOutcome | None]]] = (
+            asyncio.Queue()
+        )
         self._merge_queue: asyncio.Queue[MergeOutcome] = asyncio.Queue(maxsize=1024)
         self._tasks: set[asyncio.Task[Any]] = set()
         self._bg: list[asyncio.Task[Any]] = []
         self._iteration = 0
+        self._refine_task: asyncio.Task[Any] | None = None
+        self._refined_at = 0
+        self.refinements = 0
         self._closed = False
         self.owner_s: dict[str, float] = {}
         self.owner_max_s: dict[str, float] = {}
@@ -183,6 +198,7 @@ class SfmPipeline:
         self._iteration = max(existing, default=-1) + 1
         self.workers.start()
         self.owner.start()
+        self.refiner.start()
         await self._owner("unregistered")  # opens the database now
         self._bg = [
             asyncio.create_task(self._register_loop(), name="sfm-register"),
@@ -208,6 +224,7 @@ class SfmPipeline:
         await asyncio.gather(*self._bg, *self._tasks, return_exceptions=True)
         await asyncio.to_thread(self.workers.close)
         await asyncio.to_thread(self.owner.close)
+        await asyncio.to_thread(self.refiner.close)
 
     # -- public API
     async def submit(self, frame: Frame) -> None:
@@ -251,6 +268,9 @@ class SfmPipeline:
         """End of capture: merge the rest, then the final model (global refinement) to ``out_dir``."""
         await self.merge_now("final")
         await self._merges_idle()
+        if self._refine_task is not None:
+            with contextlib.suppress(Exception):
+                await self._refine_task
         rep: MergeReport = await self._owner("finalize", str(out_dir))
         for name in await self._owner("unregistered"):
             if not any(s["file"] == name for s in self.skipped):
@@ -321,6 +341,7 @@ class SfmPipeline:
                 n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
                 n_recent_no_prior=self.cfg.match_recent_no_prior,
                 loop_stride=self.cfg.match_loop_stride, loop_max=self.cfg.match_loop_max,
+                n_wide=self.cfg.match_wide, wide_distance_m=self.cfg.match_wide_distance_m,
             )
             others = tuple(self._ingested[i] for i in cands)
             self._ingested.append((fr.key, res.feature_path, spec))
@@ -375,6 +396,7 @@ class SfmPipeline:
                 fut = self._reg_waiters.get(k)
                 if fut is not None and not fut.done():
                     fut.set_result(k in rep.registered)
+            self._maybe_refine_global(rep.num_reg)
             if any(not f.done() for f in self._reg_waiters.values()):
                 self._register_wake.set()
 
@@ -391,7 +413,7 @@ class SfmPipeline:
         if not batch:
             return None
         fut: asyncio.Future[MergeOutcome | None] = asyncio.get_running_loop().create_future()
-        self._merge_requests.put_nowait((trigger, batch, fut))
+        self._merge_requests.put_nowait((trigger, batch, time.monotonic(), fut))
         return fut
 
     async def _merges_idle(self) -> None:
@@ -399,9 +421,9 @@ class SfmPipeline:
 
     async def _merge_loop(self) -> None:
         while True:
-            trigger, batch, fut = await self._merge_requests.get()
+            trigger, batch, t_trigger, fut = await self._merge_requests.get()
             try:
-                m = await self._merge(trigger, batch)
+                m = await self._merge(trigger, batch, t_trigger)
                 if not fut.done():
                     fut.set_result(m)
             except asyncio.CancelledError:
@@ -419,12 +441,44 @@ class SfmPipeline:
             finally:
                 self._merge_requests.task_done()
 
+    def _maybe_refine_global(self, num_reg: int) -> None:
+        """Start a global BA of a snapshot in the refiner process once the model has grown enough.
+
+        The owner only writes the snapshot (tens of ms) and later copies the refined poses
+        and points back (:meth:`LiveModel.adopt`); the BA itself never holds the owner, so
+        a merge never waits for one. Small models (``inline_global_max_images``) are
+        refined by the owner itself as they grow.
+        """
+        if self._refine_task is not None or num_reg <= self.cfg.inline_global_max_images:
+            return
+        grown = num_reg - self._refined_at
+        if grown < max(self.cfg.global_refine_min_new_images, self.cfg.refine_growth_fraction * self._refined_at):
+            return
+        self._refine_task = self._spawn(self._refine_snapshot())
+
+    async def _refine_snapshot(self) -> None:
+        try:
+            snap, out = self.work_dir / "snapshot", self.work_dir / "refined"
+            n = await self._owner("snapshot", str(snap))
+            if n == 0:
+                return
+            res: RefineResult = await self.refiner.run(
+                call_sfm, "refine_snapshot",
+                RefineJob(str(snap), str(out), self.cfg.global_ba_max_iterations, self.cfg.global_ba_max_time_s),
+            )
+            self.timings["global_s"] += res.elapsed_s
+            await self._owner("adopt", res.out_dir)
+            self._refined_at = n
+            self.refinements += 1
+        finally:
+            self._refine_task = None
+
     def _take_batch(self) -> list[_Pending]:
         batch, self._since_merge = self._since_merge, []
         self.trigger.merged()
         return batch
 
-    async def _merge(self, trigger: str, batch: list[_Pending]) -> MergeOutcome | None:
+    async def _merge(self, trigger: str, batch: list[_Pending], t_trigger: float) -> MergeOutcome | None:
         t_last_in = max(p.t_in for p in batch)
         async with self._merge_lock:
             try:
@@ -439,7 +493,7 @@ class SfmPipeline:
             m = MergeOutcome(
                 it, str(out), trigger, len(batch), rep.num_images, rep.num_reg, rep.num_points,
                 rep.mean_reproj_error_px, latency, rep.elapsed_s, rep.aligned, rep.prior_error_median_m,
-                rep.resolved_from_scratch, rep.reason,
+                rep.resolved_from_scratch, rep.reason, max(0.0, t_trigger - t_last_in),
             )
             self.registered = set(rep.registered)
             self.merges.append(m)
@@ -452,9 +506,8 @@ class SfmPipeline:
                 atomic_write_json(self.merges_dir / "latest.json", {"iteration": it, "dir": out.name, **_finite(rec)})
             with contextlib.suppress(asyncio.QueueFull):
                 self._merge_queue.put_nowait(m)
-            # Global refinement as the model grows, after the cloud is out (off the latency path).
-            if await self._owner("needs_global_refinement"):
-                self.timings["global_s"] += await self._owner("refine_global")
+            # Off the latency path, after the cloud is out: the crash-recovery copy of the live model.
+            await self._owner("checkpoint")
             return m
 
 
@@ -497,6 +550,7 @@ def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: fl
             "frame_latency_p50_s": statistics.median(pipeline.frame_s) if pipeline.frame_s else None,
             "frame_latency_max_s": max(pipeline.frame_s) if pipeline.frame_s else None,
             "errors": pipeline.errors,
+            "global_refinements": pipeline.refinements,
             "worker_restarts": pipeline.workers.restarts,
             "owner_restarts": pipeline.owner.restarts,
         }

@@ -3,13 +3,15 @@
 Three groups of functions:
 
 * **worker jobs** (run in the pool's processes, ``num_threads=1`` everywhere):
-  :func:`extract_features` (decode → check → preprocess → SIFT → ``.npz``) and
-  :func:`match_image` (brute-force SIFT matching + two-view verification → ``.pkl``);
+  :func:`extract_features` (decode → check → preprocess → SIFT → ``.npz``),
+  :func:`match_image` (brute-force SIFT matching + two-view verification → ``.pkl``) and
+  :func:`refine_snapshot` (global BA of a snapshot of the live model, in the refiner
+  process, so the owner never holds a merge behind a global BA);
 * **the owner** (:class:`LiveModel`, one per pipeline, in its own process): holds the
   COLMAP database and the live reconstruction, writes features/matches/priors into the
   database, registers new images (PnP, triangulation, local BA), bootstraps from the two
-  offset front images, aligns the model to the UAV positions (Sim3), runs global
-  refinement as the model grows, re-solves from scratch only when the model breaks,
+  offset front images (or any wide verified pair), aligns the model to the UAV positions
+  (Sim3), adopts the refiner's BA results, re-solves from scratch only when the model breaks,
   and writes each merge (``model/``, ``points.ply``, ``cameras.json``);
 * **offline helpers**: :func:`solve_from_scratch` (the baseline and the fallback),
   :func:`read_model_summary`.
@@ -21,6 +23,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import os
 import pickle
 import shutil
@@ -42,6 +45,8 @@ from n3dr.nearrt.jobs import (
     MatchJob,
     MatchResult,
     MergeReport,
+    RefineJob,
+    RefineResult,
     RegisterReport,
 )
 from n3dr.nearrt.matching import match_descriptors
@@ -72,6 +77,42 @@ def _extractor(max_image_size_px: int, max_num_features: int, first_octave: int,
         ex = pycolmap.FeatureExtractor.create(opts, pycolmap.Device.cpu)
         _EXTRACTORS[key] = ex
     return ex
+
+
+_CV_SIFT: dict[tuple[int, float], Any] = {}
+
+
+def _opencv_sift(gray: np.ndarray, max_image_size_px: int, max_num_features: int, contrast_threshold: float) -> tuple[np.ndarray, np.ndarray]:
+    """OpenCV SIFT on a uint8 (H, W) image → COLMAP-style keypoints (N, 4) and descriptors (N, 128) uint8.
+
+    Keypoints are ``x, y, scale, orientation_rad`` with COLMAP's pixel convention (the
+    centre of the top-left pixel is (0.5, 0.5)); descriptors are RootSIFT (L1, square
+    root) quantised like COLMAP's (x512, clipped to 255), the strongest
+    ``max_num_features`` by DoG response. ~6x faster than pycolmap's CPU SIFT on 324x244
+    frames (35 vs 200 ms) for the same 1024 features.
+    """
+    key = (int(max_num_features), float(contrast_threshold))
+    sift = _CV_SIFT.get(key)
+    if sift is None:
+        cv2.setNumThreads(1)
+        sift = cv2.SIFT_create(nfeatures=int(max_num_features), contrastThreshold=float(contrast_threshold))
+        _CV_SIFT[key] = sift
+    h, w = gray.shape[:2]
+    scale = 1.0
+    if max(h, w) > max_image_size_px:
+        scale = max(h, w) / float(max_image_size_px)
+        gray = cv2.resize(gray, (round(w / scale), round(h / scale)), interpolation=cv2.INTER_AREA)
+    kps, desc = sift.detectAndCompute(gray, None)
+    if not kps or desc is None:
+        return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)
+    kps, desc = kps[:max_num_features], desc[:max_num_features]
+    kpm = np.array([(k.pt[0], k.pt[1], k.size / 2.0, np.deg2rad(k.angle)) for k in kps], dtype=np.float32)
+    kpm[:, :3] *= scale
+    kpm[:, :2] += 0.5 * scale
+    d = desc.astype(np.float32)
+    d /= np.maximum(d.sum(axis=1, keepdims=True), 1e-12)
+    d = np.minimum(np.rint(512.0 * np.sqrt(d)), 255.0).astype(np.uint8)
+    return np.ascontiguousarray(kpm), np.ascontiguousarray(d)
 
 
 def read_image_file(path: str | os.PathLike[str]) -> np.ndarray:
@@ -117,9 +158,13 @@ def extract_features(job: ExtractJob) -> FeatureResult:
         return skipped(problem, w, h, digest)
     pre = apply_chain(img, PreprocessConfig(**s.preprocess))
     gray = np.ascontiguousarray(to_gray(pre))
-    kp, desc = _extractor(s.max_image_size_px, s.max_num_features, s.first_octave, s.peak_threshold).extract_from_uint8_array(gray)
-    kpm = np.ascontiguousarray(pycolmap.keypoints_to_matrix(kp), dtype=np.float32)
-    d = np.ascontiguousarray(desc.data, dtype=np.uint8)
+    if s.backend == "opencv":
+        kpm, d = _opencv_sift(gray, s.max_image_size_px, s.max_num_features, s.contrast_threshold)
+    else:
+        ex = _extractor(s.max_image_size_px, s.max_num_features, s.first_octave, s.peak_threshold)
+        kp, desc = ex.extract_from_uint8_array(gray)
+        kpm = np.ascontiguousarray(pycolmap.keypoints_to_matrix(kp), dtype=np.float32)
+        d = np.ascontiguousarray(desc.data, dtype=np.uint8)
     if len(kpm) > s.max_num_features:
         # SIFT's own limit is not applied on this path (2393 features seen on 324x244
         # frames with a 1024 limit): keep the largest-scale ones, as COLMAP does.
@@ -182,6 +227,42 @@ def match_image(job: MatchJob) -> MatchResult:
         pickle.dump(pairs, f, protocol=pickle.HIGHEST_PROTOCOL)
     os.replace(tmp, out)
     return MatchResult(job.key, str(out), len(job.others), len(pairs), time.perf_counter() - t0)
+
+
+def refine_snapshot(job: RefineJob) -> RefineResult:
+    """Refiner job: bundle-adjust a snapshot of the live model (every pose and point).
+
+    Plain BA, no retriangulation, so point ids are kept and the owner can copy the result
+    back (:meth:`LiveModel.adopt`); intrinsics fixed (they are refined by the owner's own
+    BAs, and the cameras are not copied back); afterwards the model is put back in
+    the snapshot's frame (similarity fit of the camera centres) because plain BA has a
+    free gauge. Writes ``job.out_dir`` (COLMAP binary).
+    """
+    t0 = time.perf_counter()
+    rec = pycolmap.Reconstruction(job.in_dir)
+    err0 = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
+    ids = sorted(rec.reg_image_ids())
+    before = np.array([_T_world_cam(rec.image(i))[:3, 3] for i in ids])
+    o = pycolmap.BundleAdjustmentOptions()
+    o.refine_focal_length = False
+    o.refine_extra_params = False
+    o.refine_principal_point = False
+    o.print_summary = False
+    o.ceres.solver_options.num_threads = 1
+    o.ceres.solver_options.max_num_iterations = int(job.max_iterations)
+    o.ceres.solver_options.max_solver_time_in_seconds = float(job.max_time_s)
+    pycolmap.bundle_adjustment(rec, o)
+    after = np.array([_T_world_cam(rec.image(i))[:3, 3] for i in ids])
+    if len(ids) >= 3:
+        sim = pycolmap.estimate_sim3d(after, before)
+        if sim is not None:
+            rec.transform(sim)
+    err1 = float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else float("nan")
+    out = Path(job.out_dir)
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    rec.write(str(out))
+    return RefineResult(job.out_dir, len(ids), err0, err1, time.perf_counter() - t0)
 
 
 # ----------------------------------------------------------------------------- options
@@ -344,6 +425,8 @@ class LiveModel:
         self.pending: dict[int, int] = {}
         self.given_up: set[int] = set()
         self.ready: set[int] = set()
+        self.fresh: set[int] = set()
+        """Pending images not tried yet (registered first, whatever the time budget)."""
         self._cache: Any | None = None
         self._cache_dirty = True
         self._global_num_reg = 0
@@ -351,6 +434,16 @@ class LiveModel:
         self._requeued_at = 0
         self._auto_init_at = 0
         self._merges = 0
+        self._generation = 0
+        """Bumped whenever ``rec`` is replaced (bootstrap, re-solve): a snapshot of an older
+        model is not adopted."""
+        self._snapshot: tuple[int, int] | None = None
+        """(generation, number of registered images) of the snapshot being refined."""
+        self._sims_since_snapshot: list[Any] = []
+        self._pair_inliers: dict[tuple[int, int], int] = {}
+        """(smaller id, larger id) → verified inliers of every pair in the database."""
+        self._init_tried: set[tuple[int, int]] = set()
+        self._init_tried_angle: set[tuple[tuple[int, int], float]] = set()
         self._restore()
 
     # -- persistence
@@ -376,6 +469,11 @@ class LiveModel:
         for rig in self.db.read_all_rigs():
             for sid in rig.sensor_ids():
                 self._rig_of_cam[sid.id] = rig.rig_id
+        with contextlib.suppress(Exception):  # bootstrap candidates of a restarted owner
+            pair_ids, n_inliers = self.db.read_two_view_geometry_num_inliers()
+            for pid, n in zip(pair_ids, n_inliers, strict=False):
+                a, b = pycolmap.pair_id_to_image_pair(pid)
+                self._pair_inliers[(min(a, b), max(a, b))] = int(n)
         live = self.work_dir / "live"
         if (live / "images.bin").exists():
             self.rec = pycolmap.Reconstruction(str(live))
@@ -384,6 +482,7 @@ class LiveModel:
             if iid not in registered and self.db.exists_keypoints(iid):
                 self.pending[iid] = 0
                 self.ready.add(iid)
+                self.fresh.add(iid)
 
     def _camera_id(self, spec: CameraSpec) -> int:
         key = spec.key()
@@ -449,6 +548,8 @@ class LiveModel:
         """
         if key is not None and key in self.id_of:
             self.ready.add(self.id_of[key])
+            if self.id_of[key] in self.pending:
+                self.fresh.add(self.id_of[key])
         if path is None:
             return 0
         with open(path, "rb") as f:
@@ -460,6 +561,7 @@ class LiveModel:
                 continue
             self.db.write_matches(i1, i2, matches)
             self.db.write_two_view_geometry(i1, i2, tvg)
+            self._pair_inliers[(min(i1, i2), max(i1, i2))] = len(tvg.inlier_matches)
             n += 1
         if n:
             self._cache_dirty = True
@@ -535,36 +637,77 @@ class LiveModel:
             self.pending.pop(i, None)
             rec.extract_colors_for_image(i, str(self.image_root))
         self.rec = rec
+        self._generation += 1
         return True
 
+    def _pair_candidates(self) -> list[tuple[int, int]]:
+        """Verified pairs of waiting images that could start the model, widest baseline first.
+
+        Baseline: the distance of the two position priors when both have one, else the
+        gap in capture order. Pairs already tried (at every angle) are left out.
+        """
+        cache = self._cache
+        waiting = {i for i in self.pending if i in self.ready and cache.exists_image(i)}
+        index = {self.id_of[n]: k for k, n in enumerate(self.order)}
+        name_of = {i: n for n, i in self.id_of.items()}
+        out = []
+        for (a, b), n_inl in self._pair_inliers.items():
+            if a not in waiting or b not in waiting or n_inl < self.cfg.init_min_num_inliers:
+                continue
+            if (a, b) in self._init_tried:
+                continue
+            pa, pb = self.prior_of.get(name_of[a]), self.prior_of.get(name_of[b])
+            base = float(np.linalg.norm(pa - pb)) if pa is not None and pb is not None else 0.0
+            out.append((base, abs(index.get(a, 0) - index.get(b, 0)), (a, b)))
+        out.sort(key=lambda t: (t[0], t[1]), reverse=True)
+        return [p for _, _, p in out]
+
     def _first_image_pair(self, mapper: Any, mopts: Any) -> tuple[tuple[int, int], Any] | None:
-        """The first image of a UAV with one of its later images: the widest baseline first."""
-        graph = self._cache.correspondence_graph
-        by_uav: dict[int, list[int]] = {}
-        for name in self.order:
-            iid = self.id_of[name]
-            if iid in self.pending and iid in self.ready and self._cache.exists_image(iid):
-                by_uav.setdefault(self.uav_of.get(name, 0), []).append(iid)
-        for ids in sorted(by_uav.values(), key=len, reverse=True):
-            first = ids[0]
-            tried = 0
-            for other in reversed(ids[1:]):
-                if graph.num_matches_between_images(first, other) < mopts.init_min_num_inliers:
+        """A verified pair of waiting images with a wide enough triangulation angle.
+
+        The widest pairs first, two of them at ``init_auto_min_tri_angle_deg``, then up to
+        ``init_max_attempts`` in all at ``init_min_tri_angle_deg``: in the virtual lab's
+        orbit the background makes the median triangulation angle of even a 20-degree
+        pair small, so only the lower bar passes there, 12-26 images into the capture,
+        instead of no model until the first merge's from-scratch solve. A pair is tried
+        once per bar.
+        """
+        tries = 0
+        # the higher bar gets 2 of the attempts (the widest pairs), the lower bar the rest:
+        # new verified pairs arrive with every image, and trying each at both bars in
+        # turn left the lower one starved (500-image orbit: no model after 68 images)
+        bars = ((self.cfg.init_auto_min_tri_angle_deg, 2), (self.cfg.init_min_tri_angle_deg, self.cfg.init_max_attempts))
+        for angle, budget in bars:
+            mopts.init_min_tri_angle = float(angle)
+            for pair in self._pair_candidates():
+                if tries >= budget:
+                    break
+                key = (pair, angle)
+                if key in self._init_tried_angle:
                     continue
-                tried += 1
+                self._init_tried_angle.add(key)
+                if angle == self.cfg.init_min_tri_angle_deg:
+                    self._init_tried.add(pair)
+                tries += 1
                 try:
-                    rel = mapper.estimate_initial_two_view_geometry(mopts, first, other)
+                    rel = mapper.estimate_initial_two_view_geometry(mopts, pair[0], pair[1])
                 except (IndexError, KeyError, ValueError, RuntimeError):
                     rel = None
                 if rel is not None:
-                    return (first, other), rel
-                if tried >= 6:
-                    break
+                    return pair, rel
         return None
 
-    def register(self) -> RegisterReport:
-        """Register every pending image that can be: PnP, triangulation, local BA."""
+    def register(self, budget_s: float | None = None) -> RegisterReport:
+        """Register every pending image that can be: PnP, triangulation, local BA.
+
+        Images that arrived since the last call come first (a merge waits for them); images
+        tried before (given up, then requeued as the model grew) only while the call is
+        within ``register_budget_s``: when the two UAVs' tracks meet, dozens of early
+        images become registrable at once, and registering them all in one call held the
+        owner, and the merge queued behind it, for seconds. The rest go on in later calls.
+        """
         t0 = time.perf_counter()
+        deadline = t0 + (self.cfg.register_budget_s if budget_s is None else budget_s)
         if self.given_up and self._num_reg() >= self._requeued_at + self.cfg.requeue_after_new_images:
             # the model has grown since these failed: they may see it now (UAVs meeting again)
             for i in self.given_up:
@@ -591,10 +734,16 @@ class LiveModel:
         rec = self.rec
         local_ba = opts.get_local_bundle_adjustment()
         failed: set[int] = set()
+        deferred: set[int] = set()
+        fresh = self.fresh
         while True:
             candidates = [
                 i for i in mapper.find_next_images(mopts, False) if i in self.pending and i in self.ready and i not in failed
             ]
+            candidates.sort(key=lambda i: i not in fresh)  # stable: COLMAP's order within each group
+            if candidates and time.perf_counter() > deadline:
+                deferred.update(i for i in candidates if i not in fresh)
+                candidates = [i for i in candidates if i in fresh]
             if not candidates:
                 break
             progress = False
@@ -617,7 +766,8 @@ class LiveModel:
             if not progress:
                 break
         mapper.end_reconstruction(False)
-        unreg = {i for i in todo if i in self.pending}
+        self.fresh -= todo
+        unreg = {i for i in todo if i in self.pending and i not in deferred}
         given_up = self._count_failures(unreg)
         return RegisterReport(
             attempted, tuple(self._name(i) for i in registered), given_up, bootstrapped, self._num_reg(), time.perf_counter() - t0
@@ -633,25 +783,36 @@ class LiveModel:
                 out.append(self._name(i))
         return tuple(out)
 
-    def refine_global(self) -> float:
-        """Retriangulate + iterative global BA (kept in the world frame); returns seconds."""
+    def refine_global(self, max_time_s: float | None = None, min_new_images: int = 0) -> float:
+        """Retriangulate + iterative global BA (kept in the world frame); returns seconds.
+
+        ``max_time_s``: solver time cap of each BA round (default ``global_ba_max_time_s``);
+        nothing is done unless ``min_new_images`` were registered since the last one.
+        """
         if self.rec is None or self.rec.num_reg_images() < 3:
+            return 0.0
+        if self._num_reg() - self._global_num_reg < min_new_images:
             return 0.0
         t0 = time.perf_counter()
         mapper = self._mapper()
         mapper.begin_reconstruction(self.rec)
-        self._global_refinement(mapper, self._opts())
+        self._global_refinement(mapper, self._opts(), max_time_s)
         mapper.end_reconstruction(False)
         self._align()
         return time.perf_counter() - t0
 
-    def _global_refinement(self, mapper: Any, opts: Any) -> None:
+    def _global_refinement(self, mapper: Any, opts: Any, max_time_s: float | None = None) -> None:
         mopts = opts.get_mapper()
         mopts.ba_global_ignore_redundant_points3D = True
         opts.ba_global_max_num_iterations = int(self.cfg.global_ba_max_iterations)
+        ba = opts.get_global_bundle_adjustment()
+        # each BA round is also capped in time: a 300+ image BA on a loaded machine
+        # otherwise held the owner (and the images queued behind it) for 10-30 s
+        cap = self.cfg.global_ba_max_time_s if max_time_s is None else max_time_s
+        ba.ceres.solver_options.max_solver_time_in_seconds = float(cap)
         mapper.iterative_global_refinement(
             int(self.cfg.global_ba_max_refinements), opts.ba_global_max_refinement_change, mopts,
-            opts.get_global_bundle_adjustment(), opts.get_triangulation(), False,
+            ba, opts.get_triangulation(), False,
         )
         mapper.filter_frames(mopts)
         self._global_num_reg = self.rec.num_reg_images()
@@ -685,6 +846,7 @@ class LiveModel:
         if sim is None:
             return "none", None
         self.rec.transform(sim)
+        self._sims_since_snapshot.append(sim)
         centres = np.array([_T_world_cam(self.rec.find_image_with_name(n))[:3, 3] for n in names])
         return "priors", float(np.median(np.linalg.norm(centres - locs_a, axis=1)))
 
@@ -714,6 +876,7 @@ class LiveModel:
         )
         if rec is not None and rec.num_reg_images() >= max(3, self._num_reg()):
             self.rec = rec
+            self._generation += 1
             reg = set(rec.reg_image_ids())
             self.pending = {i: 0 for i in self.id_of.values() if i not in reg and i not in self.given_up}
             self._global_num_reg = rec.num_reg_images()
@@ -726,6 +889,12 @@ class LiveModel:
         for i in self.given_up:  # the model has grown since: give them another chance
             self.pending[i] = 0
         self.given_up.clear()
+        if (
+            self.rec is not None
+            and 3 <= self._num_reg() <= self.cfg.inline_global_max_images
+            and self._num_reg() > self._global_num_reg
+        ):
+            self.refine_global()  # a small model: tens of ms, so the merge writes it adjusted
         frame, err = self._align()
         reason = self._broken(err) if self.rec is not None else (
             f"no model after {len(self.id_of)} images" if len(self.id_of) >= 12 else None
@@ -743,19 +912,72 @@ class LiveModel:
                 self.rec, out, uav_of=self.uav_of, prior_of=self.prior_of,
                 frame="world" if frame == "priors" else "sfm", extra={"iteration": iteration},
             )
-            live_tmp = self.work_dir / ".live.tmp"
-            shutil.rmtree(live_tmp, ignore_errors=True)
-            live_tmp.mkdir()
-            self.rec.write(str(live_tmp))
-            shutil.rmtree(self.work_dir / "live", ignore_errors=True)
-            os.replace(live_tmp, self.work_dir / "live")
             reg_names = tuple(self.rec.image(i).name for i in self.rec.reg_image_ids())
         n_pts = 0 if self.rec is None else int(self.rec.num_points3D())
+        if n_pts:
+            self.rec.update_point_3d_errors()  # the stored errors lag behind adopted/aligned points
         mre = float(self.rec.compute_mean_reprojection_error()) if n_pts else float("nan")
         return MergeReport(
             iteration, str(out), len(self.id_of), self._num_reg(), n_pts, mre, frame, err, resolved,
             reason or "", time.perf_counter() - t0, reg_names,
         )
+
+    def snapshot(self, out_dir: str) -> int:
+        """Write the live model to ``out_dir`` for the refiner; returns its registered images (0: none)."""
+        if self.rec is None or self.rec.num_reg_images() < 3:
+            return 0
+        out = Path(out_dir)
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        self.rec.write(str(out))
+        self._snapshot = (self._generation, self._num_reg())
+        self._sims_since_snapshot = []
+        return self._num_reg()
+
+    def adopt(self, refined_dir: str) -> dict[str, Any]:
+        """Copy the refined poses and points of a snapshot back into the live model.
+
+        Images registered and points triangulated after the snapshot keep theirs (the
+        next local BAs reconcile them); the Sim3s applied to the live model since the
+        snapshot (merge alignments) are applied to the refined model first. A snapshot of
+        a model that was replaced in the meantime is dropped.
+        """
+        t0 = time.perf_counter()
+        snap, self._snapshot = self._snapshot, None
+        if snap is None or self.rec is None or snap[0] != self._generation:
+            return {"adopted": False, "elapsed_s": time.perf_counter() - t0}
+        ref = pycolmap.Reconstruction(refined_dir)
+        for sim in self._sims_since_snapshot:
+            ref.transform(sim)
+        n_frames = n_points = 0
+        for fid in ref.reg_frame_ids():
+            if self.rec.exists_frame(fid) and self.rec.frame(fid).has_pose():
+                self.rec.frame(fid).rig_from_world = ref.frame(fid).rig_from_world
+                n_frames += 1
+        live_points = self.rec.points3D
+        for pid, p in ref.points3D.items():
+            if pid in live_points:
+                self.rec.point3D(pid).xyz = p.xyz
+                n_points += 1
+        self.rec.update_point_3d_errors()
+        self._global_num_reg = max(self._global_num_reg, snap[1])
+        return {"adopted": True, "frames": n_frames, "points": n_points, "elapsed_s": time.perf_counter() - t0}
+
+    def checkpoint(self) -> float:
+        """Write the live model to ``work_dir/live/`` (what a restarted owner resumes from).
+
+        Called right after a merge's outputs are out, off the merge's latency path.
+        """
+        if self.rec is None or self.rec.num_reg_images() == 0:
+            return 0.0
+        t0 = time.perf_counter()
+        live_tmp = self.work_dir / ".live.tmp"
+        shutil.rmtree(live_tmp, ignore_errors=True)
+        live_tmp.mkdir()
+        self.rec.write(str(live_tmp))
+        shutil.rmtree(self.work_dir / "live", ignore_errors=True)
+        os.replace(live_tmp, self.work_dir / "live")
+        return time.perf_counter() - t0
 
     def finalize(self, out_dir: str) -> MergeReport:
         """End of capture: retry every unregistered image, global refinement, write ``out_dir``."""
@@ -763,11 +985,13 @@ class LiveModel:
             self.pending[i] = 0
         self.given_up.clear()
         self.ready.update(self.pending)
-        self.register()
-        self.refine_global()
+        self.register(math.inf)
+        self.refine_global(self.cfg.final_ba_max_time_s)
         if self.pending:
-            self.register()
-        return self.merge(-1, out_dir)
+            self.register(math.inf)
+        rep = self.merge(-1, out_dir)
+        self.checkpoint()
+        return rep
 
     def unregistered(self) -> list[str]:
         """Names of ingested images that are not in the model."""

@@ -58,12 +58,18 @@ def select_match_candidates(
     n_recent_no_prior: int,
     loop_stride: int,
     loop_max: int,
+    n_wide: int = 0,
+    wide_distance_m: float = 0.35,
 ) -> list[int]:
     """Indices into ``priors`` (the images ingested so far, in order) to match a new image with.
 
     With a position prior: the ``n_recent`` latest images plus the ``n_neighbors`` nearest
-    by position among the others. Without: the ``n_recent_no_prior`` latest plus every
-    ``loop_stride``-th older image (at most ``loop_max``, newest first) for loop closure.
+    by position among the others, plus the ``n_wide`` others whose distance is closest to
+    ``wide_distance_m`` (no nearer than half of it): wider baselines than the nearest
+    neighbours give, which the bootstrap needs when the capture is dense (at 500 images
+    on a 1 m orbit the 6 nearest span only 9 degrees). Without: the ``n_recent_no_prior``
+    latest plus every ``loop_stride``-th older image (at most ``loop_max``, newest first)
+    for loop closure.
     """
     n = len(priors)
     if n == 0:
@@ -76,9 +82,18 @@ def select_match_candidates(
     recent = list(range(max(0, n - n_recent), n))
     chosen = set(recent)
     idx = [i for i, p in enumerate(priors) if p is not None and i not in chosen]
-    if idx and n_neighbors > 0:
+    if idx and (n_neighbors > 0 or n_wide > 0):
         pts = np.asarray([priors[i] for i in idx], dtype=float)
         d = np.linalg.norm(pts - np.asarray(prior_m, dtype=float), axis=1)
-        for j in np.argsort(d, kind="stable")[:n_neighbors]:
+        for j in np.argsort(d, kind="stable")[: max(n_neighbors, 0)]:
             chosen.add(idx[int(j)])
+        if n_wide > 0:
+            far = np.abs(d - wide_distance_m) + np.where(d < 0.5 * wide_distance_m, np.inf, 0.0)
+            added = 0
+            for j in np.argsort(far, kind="stable"):
+                if added >= n_wide or not np.isfinite(far[j]):
+                    break
+                if idx[int(j)] not in chosen:
+                    chosen.add(idx[int(j)])
+                    added += 1
     return sorted(chosen)

@@ -72,6 +72,13 @@ def test_candidates_with_priors_are_recent_plus_nearest() -> None:
     c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2,
                                 n_recent_no_prior=10, loop_stride=3, loop_max=12)
     assert c == [2, 4, 5, 18, 19]
+    # wide baselines: the two others nearest to 8 m away (none nearer than 4 m)
+    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2,
+                                n_recent_no_prior=10, loop_stride=3, loop_max=12, n_wide=2, wide_distance_m=8.0)
+    assert c == [2, 4, 5, 11, 12, 18, 19]
+    few = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (5.0, 0.0, 0.0)]  # only one far enough (>= 4 m)
+    assert select_match_candidates((0.5, 0.0, 0.0), few, n_neighbors=0, n_recent=0, n_recent_no_prior=10,
+                                   loop_stride=3, loop_max=12, n_wide=2, wide_distance_m=8.0) == [2]
 
 
 def test_candidates_without_priors_add_loop_closure() -> None:

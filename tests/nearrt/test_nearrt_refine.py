@@ -1,0 +1,96 @@
+"""Global BA off the owner: the refiner's snapshot BA and the owner adopting its result;
+the OpenCV SIFT backend's COLMAP conventions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+
+from n3dr.nearrt import sfm
+from n3dr.nearrt.config import SfmConfig
+from n3dr.nearrt.jobs import RefineJob
+
+
+def _synthetic() -> pycolmap.Reconstruction:
+    """A small exact reconstruction (1 camera, 10 frames, 300 points; pycolmap's generator)."""
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs = 1
+    o.num_frames_per_rig = 10
+    o.num_points3D = 300
+    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    o.camera_params = [600.0, 600.0, 512.0, 384.0]
+    pycolmap.set_random_seed(0)
+    return pycolmap.synthesize_dataset(o)
+
+
+def _perturbed(rec: pycolmap.Reconstruction, sigma: float, seed: int) -> pycolmap.Reconstruction:
+    out = pycolmap.Reconstruction(rec)
+    rng = np.random.default_rng(seed)
+    for pid in out.point3D_ids():
+        out.point3D(pid).xyz = out.point3D(pid).xyz + rng.normal(0.0, sigma, 3)
+    out.update_point_3d_errors()
+    return out
+
+
+def _centres(rec: pycolmap.Reconstruction) -> np.ndarray:
+    return np.array([sfm._T_world_cam(rec.image(i))[:3, 3] for i in sorted(rec.reg_image_ids())])
+
+
+def test_refine_snapshot_lowers_error_and_keeps_the_frame(tmp_path: Path) -> None:
+    truth = _synthetic()
+    noisy = _perturbed(truth, 0.05, seed=1)
+    (tmp_path / "snap").mkdir()
+    noisy.write(str(tmp_path / "snap"))
+    res = sfm.refine_snapshot(RefineJob(str(tmp_path / "snap"), str(tmp_path / "ref"), 100, 30.0))
+    assert res.num_reg == 10
+    # noise-free observations: BA takes the error from pixels to (almost) nothing
+    assert res.mean_reproj_error_before_px > 1.0
+    assert res.mean_reproj_error_after_px < 0.05 * res.mean_reproj_error_before_px
+    ref = pycolmap.Reconstruction(str(tmp_path / "ref"))
+    assert set(ref.point3D_ids()) == set(noisy.point3D_ids())  # ids kept: the owner copies by id
+    # the free gauge of plain BA is undone: the cameras stay where the snapshot had them
+    # (the camera centres of the synthetic scene are several units apart; 1e-3 is far below)
+    assert np.abs(_centres(ref) - _centres(noisy)).max() < 1e-3 * np.ptp(_centres(noisy))
+
+
+def test_adopt_copies_refined_poses_and_points_through_later_alignments(tmp_path: Path) -> None:
+    truth = _synthetic()
+    lm = sfm.LiveModel(tmp_path / "work", tmp_path, SfmConfig())
+    lm.rec = _perturbed(truth, 0.05, seed=2)
+    assert lm.snapshot(str(tmp_path / "snap")) == 10
+    sfm.refine_snapshot(RefineJob(str(tmp_path / "snap"), str(tmp_path / "ref"), 100, 30.0))
+    refined = pycolmap.Reconstruction(str(tmp_path / "ref"))
+    # a merge aligned the live model (a Sim3) between the snapshot and the adoption
+    sim = pycolmap.Sim3d(2.0, pycolmap.Rotation3d(np.array([0.0, 0.0, 0.3, 0.9539392])), np.array([1.0, -2.0, 0.5]))
+    lm.rec.transform(sim)
+    lm._sims_since_snapshot.append(sim)
+    err_before = lm.rec.compute_mean_reprojection_error()
+    info = lm.adopt(str(tmp_path / "ref"))
+    assert info["adopted"] and info["frames"] == 10 and info["points"] == refined.num_points3D()
+    refined.transform(sim)
+    np.testing.assert_allclose(_centres(lm.rec), _centres(refined), atol=1e-9)
+    assert lm.rec.compute_mean_reprojection_error() < 0.05 * err_before
+    # a snapshot of a model that was replaced since (bootstrap / re-solve) is dropped
+    lm.snapshot(str(tmp_path / "snap2"))
+    lm._generation += 1
+    assert lm.adopt(str(tmp_path / "ref"))["adopted"] is False
+    lm.close()
+
+
+def test_opencv_sift_uses_colmap_conventions() -> None:
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 256, (244, 324)).astype(np.uint8), (0, 0), 1.5)
+    kp, desc = sfm._opencv_sift(img, 640, 500, 0.02)
+    assert kp.shape == (500, 4) and desc.shape == (500, 128) and desc.dtype == np.uint8
+    # RootSIFT quantised like COLMAP's: unit L2 norm before the x512 scaling (<= by clipping)
+    norms = np.linalg.norm(desc.astype(float), axis=1)
+    assert np.all(norms > 440) and np.all(norms < 520)
+    # COLMAP's pixel convention: OpenCV's keypoint + 0.5
+    ref = cv2.SIFT_create(nfeatures=500, contrastThreshold=0.02).detect(img, None)[:500]
+    np.testing.assert_allclose(kp[:, :2], np.array([k.pt for k in ref]) + 0.5, atol=1e-4)
+    # a downscaled run (max size 162) gives coordinates in the full-resolution frame
+    kp_small, _ = sfm._opencv_sift(img, 162, 500, 0.02)
+    assert kp_small[:, 0].max() > 200 and kp_small[:, 0].max() <= 324 and kp_small[:, 1].max() <= 244
