@@ -165,6 +165,9 @@ class Trainer:
         self.device = pick_device(cfg)
         if self.device.type == "cpu":
             tune_cpu_allocator()
+            from n3dr.nerf.cpu_kernels import hashgrid_ext
+
+            hashgrid_ext()  # build/load the CPU kernel now, not on the training clock
         if cfg.threads:
             torch.set_num_threads(cfg.threads)
         torch.manual_seed(cfg.seed)
