@@ -18,6 +18,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from n3dr.nerf.cpu_kernels import HashEncodeCPU, hashgrid_ext
+
 PRIMES = (1, 2654435761, 805459861)
 # The same primes as int32 two's complement: products wrap like uint32 and the low log2(T)
 # bits (all we keep, T a power of two) are identical to the uint32 hash.
@@ -128,8 +130,6 @@ class HashEncoding(nn.Module):
         if x.shape[0] == 0:  # e.g. a chunk of rays that all miss the occupied cells
             return x.new_zeros((0, 2 * self.n_levels)) + 0.0 * self.table.sum()
         if use_kernel is not False and x.device.type == "cpu" and self.table.dtype == torch.float32:
-            from n3dr.nerf.cpu_kernels import HashEncodeCPU, hashgrid_ext
-
             if hashgrid_ext() is not None:
                 return HashEncodeCPU.apply(x, self.table, self.res, self.level_weights, self.n_dense, self.table_size)
             if use_kernel:
