@@ -239,7 +239,8 @@ def run_suite(args) -> int:
                                     eval_views=args.eval_views, final_views=args.final_views, lpips_net="alex",
                                     threads=args.threads, console=console,
                                     render_dir=None if args.renders is None else args.renders / name / vname,
-                                    unbounded=unb)
+                                    unbounded=unb,
+                                    run_dir=None if args.keep_runs is None else args.keep_runs / name / vname)
             r["variant_args"] = {"param": args.param, "camera_opt": cam, "normalization": norm, "unbounded": unb}
             r["load_after"] = load()
             res["results"].setdefault(name, {})[vname] = r
@@ -270,6 +271,7 @@ def main() -> int:
     ap.add_argument("--unbounded", default="auto", choices=["auto", "on", "off"],
                     help="with --suite: nerf.unbounded of the current preset's runs")
     ap.add_argument("--renders", type=Path, help="with --suite: write the last checkpoint's renders (above ground truth) here")
+    ap.add_argument("--keep-runs", type=Path, help="with --suite: keep each run folder (checkpoint) under DIR/SCENE/VARIANT")
     ap.add_argument("--append", action="store_true", help="with --suite: add to the results already in --json")
     ap.add_argument("--cache", type=Path, help="with --suite: dataset cache (default .cache/bench_nerf)")
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 min per scene)")

@@ -192,8 +192,11 @@ def train_and_measure(dataset_dir: Path, *, params, camera_opt: str, normalizati
                       checkpoints_min: list[float], eval_views: int, final_views: int | None = None,
                       lpips_net: str | None = "alex",
                       threads: int | None = 2, seed: int = 0, mask_dilate_px: int = 4, console=None,
-                      render_dir: Path | None = None, unbounded: str = "auto") -> dict:
-    """Train ``params`` on a dataset folder; held-out metrics at each checkpoint (the last on every view)."""
+                      render_dir: Path | None = None, unbounded: str = "auto", run_dir: Path | None = None) -> dict:
+    """Train ``params`` on a dataset folder; held-out metrics at each checkpoint (the last on every view).
+
+    ``run_dir``: keep the run folder (run.json, last checkpoint) there instead of a temporary one.
+    """
     import tempfile
 
     import torch
@@ -207,7 +210,7 @@ def train_and_measure(dataset_dir: Path, *, params, camera_opt: str, normalizati
     minutes = max(checkpoints_min)
     params = params.with_(max_minutes=minutes, max_iters=10**9)
     cfg = NerfConfig(preset="cpu", camera_opt=camera_opt, threads=threads, seed=seed, max_minutes=minutes,  # type: ignore[arg-type]
-                     unbounded=unbounded)  # type: ignore[arg-type]
+                     unbounded=unbounded, resume=False)  # type: ignore[arg-type]
     splits = load_dataset_dir(Path(dataset_dir), params.max_width_px)
     test = splits.test
     assert test is not None, f"{dataset_dir} has no held-out split"
@@ -241,8 +244,9 @@ def train_and_measure(dataset_dir: Path, *, params, camera_opt: str, normalizati
         if pending and tr.elapsed_s >= 60.0 * pending[0]:
             measure(tr, sub, pending.pop(0))
 
-    with tempfile.TemporaryDirectory() as run:
-        tr = Trainer(splits.train, cfg, Path(run), params=params, console=console, callbacks=[callback],
+    with tempfile.TemporaryDirectory() as tmp_run:
+        run = Path(tmp_run) if run_dir is None else Path(run_dir)
+        tr = Trainer(splits.train, cfg, run, params=params, console=console, callbacks=[callback],
                      normalization=norm)
         summary = tr.train()
         last = list(range(n_all)) if final_views is None or final_views >= n_all else \

@@ -137,29 +137,86 @@ def write_orbit_video(model: NerfModel, T_train_norm: np.ndarray, cam: CameraInt
     return path
 
 
+def multiview_consistency(points: np.ndarray, source_view: np.ndarray, poses: np.ndarray, cams: list[CameraIntrinsics],
+                          depths: np.ndarray, accs: np.ndarray, tol: float, min_accumulation: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """For points (P, 3) seen in ``source_view`` (P,), count the other views that confirm / contradict them.
+
+    ``poses`` (V, 3, 4) OpenCV camera-to-world, ``cams`` the views' pinhole intrinsics, ``depths`` and
+    ``accs`` (V, H, W) their rendered ray distances and accumulations. A point inside view j's image,
+    in front of its camera, is *confirmed* by j when j's rendered surface lies within ``tol`` of it
+    along j's ray, *contradicted* when j sees past it (an empty pixel, or a surface more than ``tol``
+    behind it: j's ray crosses the point's place without stopping); a surface in front of it (the
+    point is occluded in j) says nothing. Returns (confirmed, contradicted) counts (P,) int.
+    """
+    P = len(points)
+    conf = np.zeros(P, np.int32)
+    contra = np.zeros(P, np.int32)
+    V, H, W = depths.shape
+    for j in range(V):
+        R, c = poses[j, :3, :3], poses[j, :3, 3]
+        q = (points - c) @ R  # camera frame
+        z = q[:, 2]
+        K = cams[j]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.floor(K.fx * q[:, 0] / z + K.cx)
+            v = np.floor(K.fy * q[:, 1] / z + K.cy)
+        inside = (z > 1e-6) & (u >= 0) & (u < W) & (v >= 0) & (v < H) & (source_view != j)
+        ii = np.nonzero(inside)[0]
+        uu, vv = u[ii].astype(int), v[ii].astype(int)
+        dist = np.linalg.norm(points[ii] - c, axis=-1)
+        dj, aj = depths[j, vv, uu], accs[j, vv, uu]
+        empty = aj <= min_accumulation
+        conf[ii] += (~empty & (np.abs(dj - dist) <= tol)).astype(np.int32)
+        contra[ii] += (empty | (dj > dist + tol)).astype(np.int32)
+    return conf, contra
+
+
 def depth_point_cloud(model: NerfModel, rays: RayGenerator, hw: tuple[int, int], views: list[int],
                       camera_opt: CameraOptimizer | None, min_accumulation: float = 0.5,
-                      max_points: int = 1_000_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      max_points: int = 1_000_000, seed: int = 0, *, cams: list[CameraIntrinsics] | None = None,
+                      depth_tol: float = 0.03, box: tuple[np.ndarray, np.ndarray] | None = None,
+                      stats: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points (P, 3), colours (P, 3) and camera centres (P, 3) from rendered median depth, normalised frame.
 
-    Keeps pixels with accumulation > ``min_accumulation`` whose point lies in the inner box.
+    Keeps pixels with accumulation > ``min_accumulation`` whose point lies in the inner box (and in
+    ``box`` = (lo, hi), the dataset's object box, when given). With ``cams`` (the views' intrinsics)
+    a point must also be confirmed by at least one other view and by at least as many as see
+    through it (:func:`multiview_consistency`, tolerance ``depth_tol`` normalised units): fog that a
+    few training views overfit and surfaces behind it are what that removes. ``stats`` gets counts.
     """
-    pts, cols, eyes = [], [], []
+    pts, cols, eyes, src = [], [], [], []
+    depths, accs, poses = [], [], []
     H, W = hw
-    for i in views:
+    for k, i in enumerate(views):
         r = render_image(model, rays, i, hw, camera_opt=camera_opt, appearance_idx=i)
         with torch.no_grad():
             vv, uu = torch.meshgrid(torch.arange(H), torch.arange(W), indexing="ij")
             dev = rays.poses.device
             img = torch.full((H * W,), i, device=dev)
             o, d = rays.rays(img, vv.reshape(-1).to(dev), uu.reshape(-1).to(dev), camera_opt)
+            T = rays.poses[i] if camera_opt is None else camera_opt.apply(rays.poses[i:i + 1], img[:1])[0]
         o, d = o.cpu().numpy(), d.cpu().numpy()
         p = o + d * r["depth"].reshape(-1, 1)
         keep = (r["accumulation"].reshape(-1) > min_accumulation) & (np.abs(p).max(-1) < 1.0)
+        if box is not None:
+            keep &= np.all((p >= box[0]) & (p <= box[1]), axis=-1)
         pts.append(p[keep])
         cols.append(r["rgb"].reshape(-1, 3)[keep])
         eyes.append(o[keep])
-    P, C, E = np.concatenate(pts), np.concatenate(cols), np.concatenate(eyes)
+        src.append(np.full(int(keep.sum()), k))
+        depths.append(r["depth"])
+        accs.append(r["accumulation"])
+        poses.append(T.detach().cpu().numpy())
+    P, C, E, S = np.concatenate(pts), np.concatenate(cols), np.concatenate(eyes), np.concatenate(src)
+    if stats is not None:
+        stats["points_opaque"] = int(len(P))
+    if cams is not None and len(views) > 1:
+        conf, contra = multiview_consistency(P, S, np.stack(poses), [cams[i] for i in views], np.stack(depths),
+                                             np.stack(accs), depth_tol, min_accumulation)
+        ok = (conf >= 1) & (conf >= contra)
+        P, C, E = P[ok], C[ok], E[ok]
+        if stats is not None:
+            stats["points_consistent"] = int(ok.sum())
     if len(P) > max_points:
         sel = np.random.default_rng(seed).choice(len(P), max_points, replace=False)
         P, C, E = P[sel], C[sel], E[sel]

@@ -194,12 +194,24 @@ class NerfModel(nn.Module):
         cand = piecewise_edges(near, far, p.occ_outer_candidates, p.camera_distance + 1.0, jitter=train, generator=gen)
         mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
         x = (o.detach()[:, None, :] + d.detach()[:, None, :] * mid[..., None]).reshape(-1, 3)
-        occ = self.outer.query(x) & (x.abs().amax(dim=-1) > p.occ_box)
-        t0o, t1o, vo = compact_occupied(cand, occ.reshape(R, -1), p.occ_outer_max_samples, spread=True)
+        outside = x.abs().amax(dim=-1) > p.occ_box
+        if p.occ_outer_pdf:
+            # the outer grid as a proposal: weights of its density along the ray (what lies behind a
+            # wall gets none), K intervals by inverse CDF, so samples gather where the rays end
+            dens = (self.outer.density_at(x) * outside).reshape(R, -1)
+            w, _ = render_weights(dens, cand[:, 1:] - cand[:, :-1])
+            edges = pdf_edges(cand, w, p.occ_outer_max_samples, jitter=train, generator=gen)
+            t0o, t1o = edges[:, :-1], edges[:, 1:]
+            vo = (dens > 0).any(dim=-1, keepdim=True).expand_as(t0o).clone()
+        else:
+            occ = self.outer.query(x) & outside
+            t0o, t1o, vo = compact_occupied(cand, occ.reshape(R, -1), p.occ_outer_max_samples, spread=True)
         if hit is not None:  # spread intervals are stretched: keep them off the box's chord
             h, a, b = hit[:, None], t_in[:, None], t_out[:, None]
+            vo = vo & ~(h & (t0o >= a) & (t1o <= b))  # wholly inside the chord: the box samples cover it
             t1o = torch.where(h & (t0o < a), torch.minimum(t1o, a), t1o)
             t0o = torch.where(h & (t0o < b) & (t1o > b), torch.maximum(t0o, b), t0o)
+        t0o, t1o = torch.where(vo, t0o, t1o), t1o  # unused slots: zero length
         t0, t1, valid = torch.cat([t0, t0o], -1), torch.cat([t1, t1o], -1), torch.cat([valid, vo], -1)
         order = torch.argsort(torch.where(valid, t0, torch.full_like(t0, float("inf"))), dim=-1)
         return t0.gather(-1, order), t1.gather(-1, order), valid.gather(-1, order)

@@ -47,6 +47,20 @@ def evaluate_heldout(tr: Trainer, test: ImageSet, out_dir: Path, lpips_net: str 
             "test_pose_refine_s": refine_s}
 
 
+def object_box_norm(meta: dict, norm, margin_m: float = 0.01) -> tuple[np.ndarray, np.ndarray] | None:
+    """The dataset's object box (n3dr block ``object_bbox_m``) grown by ``margin_m``, in the normalised frame.
+
+    The exported cloud is the object's: a stand, the floor or a wall that the sampling box also
+    holds is left out. None when the dataset declares no box.
+    """
+    box = meta.get("object_bbox_m") if isinstance(meta, dict) else None
+    if box is None:
+        return None
+    lo, hi = (np.asarray(b, dtype=np.float64) for b in box)
+    c, s = np.asarray(norm.center), norm.scale
+    return (lo - margin_m - c) * s, (hi + margin_m - c) * s
+
+
 def _scaled(s: ImageSet, views: list[int], scale: float) -> ImageSet:
     """The chosen views of an image set with images and intrinsics resized by ``scale``."""
     import cv2
@@ -89,7 +103,11 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
         if cam_opt is not None:  # carry the refined poses of those views over
             with torch.no_grad():
                 small.rays.poses.copy_(cam_opt.apply(tr.data.rays.poses[views], torch.tensor(views, device=tr.device)))
-        P, C, eyes = E.depth_point_cloud(tr.model, small.rays, small.hw, list(range(len(views))), None)
+        stats: dict = {}
+        P, C, eyes = E.depth_point_cloud(tr.model, small.rays, small.hw, list(range(len(views))), None,
+                                         cams=small.intrinsics, box=object_box_norm(splits.train.meta, tr.norm),
+                                         stats=stats)
         metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(eyes), run_dir)
+        metrics["export"].update(stats)
     E.write_json(run_dir / "metrics.json", metrics)
     return metrics

@@ -53,6 +53,7 @@ class NerfParams:
     occ_outer_res: int = 64
     occ_outer_candidates: int = 64
     occ_outer_max_samples: int = 16
+    occ_outer_pdf: bool = False  # place the outer samples by the outer grid's density (transmittance-weighted) instead of spreading them
     occ_outer_near_frac: float = 0.5  # outer samples start at this fraction of the camera's distance to the centre
     # scene
     camera_distance: float = 2.0
@@ -61,11 +62,18 @@ class NerfParams:
     background: Literal["mlp", "last_sample", "white", "black"] = "mlp"
     # optimisation
     rays_per_batch: int = 4096
+    # instant-NGP's dynamic batch: when set, the rays of each step are resized so that a step
+    # evaluates about this many field samples (rays_per_batch is the first step's)
+    target_samples_per_batch: int | None = None
+    max_rays_per_batch: int = 1 << 16
     max_iters: int = 30000
     max_minutes: float = 60.0
     lr: float = 1e-2
     lr_final: float = 1e-4
     lr_decay_progress: float = 6.67
+    lr_hold_progress: float = 0.0  # the field lr stays at lr until this progress, then decays to lr_final
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.999
     camera_lr: float = 1e-3
     camera_lr_final: float = 1e-4
     camera_lr_decay_progress: float = 0.167

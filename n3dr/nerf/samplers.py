@@ -111,6 +111,17 @@ class OccupancyGrid(nn.Module):
         """Occupancy (N,) bool of normalised scene points x (N, 3)."""
         return self.occupied.reshape(-1)[self.cell_index(self.to_unit(x))]
 
+    def density_at(self, x: Tensor) -> Tensor:
+        """The grid's density estimate (N,) at normalised scene points x (N, 3), zero in empty cells.
+
+        Before the first update every cell is occupied with an unknown density: 1 everywhere.
+        """
+        c = self.cell_index(self.to_unit(x))
+        occ = self.occupied.reshape(-1)[c]
+        if int(self.n_updates) == 0:
+            return occ.float()
+        return torch.where(occ, self.density_ema.reshape(-1)[c], torch.zeros((), device=x.device))
+
     def to_unit(self, x: Tensor) -> Tensor:
         """Scene points (N, 3) → grid coordinates in [0, 1]^3 (contracted cube or scene box)."""
         if self.box_half is None:

@@ -166,18 +166,29 @@ def tune_cpu_allocator() -> bool:
         return False
 
 
-def make_adam(params: list, lr: float) -> torch.optim.Optimizer:
+def make_adam(params: list, lr: float, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.Optimizer:
     """Adam (eps 1e-15, nerfacto's) with the fused kernel where this torch build has it."""
     try:
-        return torch.optim.Adam(params, lr=lr, eps=1e-15, fused=True)
+        return torch.optim.Adam(params, lr=lr, betas=betas, eps=1e-15, fused=True)
     except (RuntimeError, TypeError, ValueError):  # pragma: no cover - older torch / devices
-        return torch.optim.Adam(params, lr=lr, eps=1e-15)
+        return torch.optim.Adam(params, lr=lr, betas=betas, eps=1e-15)
 
 
 def exp_decay(lr0: float, lr1: float, x: float) -> float:
     """Log-linear decay from lr0 (x = 0) to lr1 (x ≥ 1)."""
     x = min(max(x, 0.0), 1.0)
     return math.exp(math.log(lr0) * (1.0 - x) + math.log(lr1) * x)
+
+
+def next_batch_rays(n_rays: int, n_samples: int, target_samples: int, max_rays: int, min_rays: int = 256) -> int:
+    """Rays of the next step so that it evaluates about ``target_samples`` field samples (instant-NGP).
+
+    The step just taken traced ``n_rays`` rays with ``n_samples`` samples; the change per step is
+    limited to a factor 2 either way so that one odd batch does not swing the next.
+    """
+    per_ray = max(n_samples, 1) / max(n_rays, 1)
+    want = target_samples / per_ray
+    return int(min(max(want, n_rays / 2.0, min_rays), 2.0 * n_rays, max_rays))
 
 
 def psnr_from_mse(mse: float) -> float:
@@ -224,8 +235,9 @@ class Trainer:
         self.optimizers: dict[str, torch.optim.Optimizer] = {}
         for name, params_ in self.model.param_groups().items():
             lr = p.camera_lr if name == "camera_opt" else p.lr
-            self.optimizers[name] = make_adam(params_, lr)
+            self.optimizers[name] = make_adam(params_, lr, (p.adam_beta1, p.adam_beta2))
         self.step = 0
+        self.n_rays = p.rays_per_batch  # rays of the next step (dynamic with target_samples_per_batch)
         self.elapsed_s = 0.0
         self.source = source
         self.last_checkpoint: Path | None = None
@@ -243,7 +255,8 @@ class Trainer:
             if name == "camera_opt":
                 lr = exp_decay(p.camera_lr, p.camera_lr_final, prog / p.camera_lr_decay_progress)
             else:
-                lr = exp_decay(p.lr, p.lr_final, prog / p.lr_decay_progress)
+                x = max(prog - p.lr_hold_progress, 0.0) / max(p.lr_decay_progress - p.lr_hold_progress, 1e-9)
+                lr = exp_decay(p.lr, p.lr_final, x)
             for g in opt.param_groups:
                 g["lr"] = lr
         if p.c2f_start_levels is not None:
@@ -277,6 +290,7 @@ class Trainer:
             "step": self.step,
             "elapsed_s": self.elapsed_s,
             "rng": self.gen.get_state(),
+            "n_rays": self.n_rays,
         }
         path = self.ckpt_dir / f"step_{self.step:07d}.pt"
         tmp = path.with_suffix(".tmp")
@@ -296,6 +310,7 @@ class Trainer:
         self.step = int(state["step"])
         self.elapsed_s = float(state["elapsed_s"])
         self.gen.set_state(state["rng"])
+        self.n_rays = int(state.get("n_rays", self.n_rays))
         self.last_checkpoint = path
 
     def maybe_resume(self) -> bool:
@@ -318,7 +333,7 @@ class Trainer:
         p = self.params
         prog = self.progress()
         self._apply_schedules(prog)
-        img, v, u = self.sample_batch(p.rays_per_batch)
+        img, v, u = self.sample_batch(self.n_rays)
         target = self.data.images[img, v, u].float() / 255.0
         cam_opt = self.model.camera_opt if self.model.camera_opt.mode != "off" else None
         # pose gradients flow through every sample position (about half the step's cost on the
@@ -349,8 +364,11 @@ class Trainer:
         self.step += 1
         if self.model.occupancy is not None and self.step >= p.occ_warmup_iters and self.step % p.occ_update_every == 0:
             self.model.update_occupancy(self.dev_gen)
+        if p.target_samples_per_batch:
+            self.n_rays = next_batch_rays(self.n_rays, out.n_samples, p.target_samples_per_batch, p.max_rays_per_batch)
         mse = float(terms["rgb"].detach())
-        return {"loss": float(loss.detach()), "psnr": psnr_from_mse(mse), "samples": out.n_samples}
+        return {"loss": float(loss.detach()), "psnr": psnr_from_mse(mse), "samples": out.n_samples,
+                "rays": int(img.shape[0])}
 
     def train(self) -> dict:
         """Train until the iteration or time budget is spent; returns a summary dict."""
@@ -362,6 +380,7 @@ class Trainer:
         stats = {"loss": float("nan"), "psnr": float("nan"), "samples": 0}
         psnr_ema = None
         n_samples_total = 0
+        n_rays_total = 0
         steps_here = 0
         t_here = time.perf_counter()
         with Progress(
@@ -375,6 +394,7 @@ class Trainer:
                 self.elapsed_s = time.perf_counter() - t_start - self.paused_s
                 steps_here += 1
                 n_samples_total += stats["samples"]
+                n_rays_total += stats["rays"]
                 psnr_ema = stats["psnr"] if psnr_ema is None else 0.9 * psnr_ema + 0.1 * stats["psnr"]
                 for cb in self.callbacks:
                     cb(self, self.step)
@@ -390,6 +410,7 @@ class Trainer:
         return {
             "steps": self.step, "elapsed_s": self.elapsed_s, "train_psnr_ema": psnr_ema,
             "it_per_s": steps_here / wall, "samples_per_s": n_samples_total / wall,
+            "rays_per_s": n_rays_total / wall, "rays_per_batch_last": self.n_rays,
             "checkpoint": str(self.last_checkpoint),
         }
 

@@ -71,3 +71,23 @@ def test_occupancy_sampler_trains_and_skips_space(sphere_dir, tmp_path):
     # the grid has carved away part of the cube and training has improved the fit
     assert occ < 0.9, occ
     assert out["train_psnr_ema"] > first + 3.0, (first, out["train_psnr_ema"])
+
+
+def test_dynamic_batch_follows_the_sample_target(sphere_dir, tmp_path):
+    from n3dr.nerf.trainer import next_batch_rays
+
+    # 10 samples per ray, target 4000 → 400 rays; one step moves by at most a factor 2 either way
+    assert next_batch_rays(1000, 10_000, 4000, 1 << 16) == 500
+    assert next_batch_rays(500, 5_000, 4000, 1 << 16) == 400
+    assert next_batch_rays(400, 400, 4000, 1 << 16) == 800
+    assert next_batch_rays(400, 400, 4000, 600) == 600  # capped
+    splits = load_dataset_dir(sphere_dir)
+    cfg = NerfConfig(preset="test", camera_opt="off", threads=1, sampler="occupancy")
+    target = 3000
+    p = resolve_params(cfg).with_(max_iters=60, rays_per_batch=64, target_samples_per_batch=target)
+    tr = Trainer(splits.train, cfg, tmp_path, params=p)
+    samples = [tr.train_step()["samples"] for _ in range(60)]
+    # the batch grew from 64 rays until a step evaluates about the target (the grid carves meanwhile)
+    assert tr.n_rays > 64
+    late = samples[-20:]
+    assert 0.5 * target < sum(late) / len(late) < 1.5 * target, late
