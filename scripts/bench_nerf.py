@@ -226,7 +226,9 @@ def run_suite(args) -> int:
                            "views, the last on all of them; the clock stops while evaluating"}
     variants = [(args.variant, CPU_NOW.with_(**parse_params(args.param)), args.camera_opt_new, args.normalization,
                  args.unbounded)]
-    if args.baseline:
+    if args.baseline_only:  # one variant per invocation keeps each run short (a shared CPU lock)
+        variants = []
+    if args.baseline or args.baseline_only:
         variants.append(("baseline", CPU_ISSUE14_BASELINE, "SO3xR3", "cameras", "off"))
     for name in names:
         spec = B.SCENES[name]
@@ -271,6 +273,7 @@ def main() -> int:
     ap.add_argument("--unbounded", default="auto", choices=["auto", "on", "off"],
                     help="with --suite: nerf.unbounded of the current preset's runs")
     ap.add_argument("--renders", type=Path, help="with --suite: write the last checkpoint's renders (above ground truth) here")
+    ap.add_argument("--baseline-only", action="store_true", help="with --suite: only the baseline variant (see --baseline)")
     ap.add_argument("--keep-runs", type=Path, help="with --suite: keep each run folder (checkpoint) under DIR/SCENE/VARIANT")
     ap.add_argument("--append", action="store_true", help="with --suite: add to the results already in --json")
     ap.add_argument("--cache", type=Path, help="with --suite: dataset cache (default .cache/bench_nerf)")

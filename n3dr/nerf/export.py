@@ -138,13 +138,15 @@ def write_orbit_video(model: NerfModel, T_train_norm: np.ndarray, cam: CameraInt
 
 
 def multiview_consistency(points: np.ndarray, source_view: np.ndarray, poses: np.ndarray, cams: list[CameraIntrinsics],
-                          depths: np.ndarray, accs: np.ndarray, tol: float, min_accumulation: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+                          depths: np.ndarray, accs: np.ndarray, tol: float, min_accumulation: float = 0.5,
+                          tol_px: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
     """For points (P, 3) seen in ``source_view`` (P,), count the other views that confirm / contradict them.
 
     ``poses`` (V, 3, 4) OpenCV camera-to-world, ``cams`` the views' pinhole intrinsics, ``depths`` and
     ``accs`` (V, H, W) their rendered ray distances and accumulations. A point inside view j's image,
     in front of its camera, is *confirmed* by j when j's rendered surface lies within ``tol`` of it
-    along j's ray, *contradicted* when j sees past it (an empty pixel, or a surface more than ``tol``
+    along j's ray (``tol`` plus ``tol_px`` pixels' footprint at the point's distance: a surface
+    seen at a slant moves that much between neighbouring pixels), *contradicted* when j sees past it (an empty pixel, or a surface more than ``tol``
     behind it: j's ray crosses the point's place without stopping); a surface in front of it (the
     point is occluded in j) says nothing. Returns (confirmed, contradicted) counts (P,) int.
     """
@@ -166,8 +168,9 @@ def multiview_consistency(points: np.ndarray, source_view: np.ndarray, poses: np
         dist = np.linalg.norm(points[ii] - c, axis=-1)
         dj, aj = depths[j, vv, uu], accs[j, vv, uu]
         empty = aj <= min_accumulation
-        conf[ii] += (~empty & (np.abs(dj - dist) <= tol)).astype(np.int32)
-        contra[ii] += (empty | (dj > dist + tol)).astype(np.int32)
+        t = tol + tol_px * dist / min(K.fx, K.fy)
+        conf[ii] += (~empty & (np.abs(dj - dist) <= t)).astype(np.int32)
+        contra[ii] += (empty | (dj > dist + t)).astype(np.int32)
     return conf, contra
 
 

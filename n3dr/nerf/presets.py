@@ -133,6 +133,12 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     appearance_dim=0,  # no per-image embedding: the mean embedding matched no held-out view
     log2_table_size=19,  # fewer hash collisions on the fine levels
     occ_update_occupied=True, occ_update_fraction=0.1,  # the grid follows the field: fog leaves it fast
+    # second pass (docs/nerf.md, "What each step learns"): a step traced 1536 rays but only ~6 k
+    # samples once the grid had carved, so fixed costs (fused Adam over the 12.6 M table entries,
+    # zeroing its gradient) dominated; and the field lr fell to 1e-3 by mid-run, while the fine
+    # levels were still being unlocked
+    target_samples_per_batch=16384,  # instant-NGP's dynamic batch: ~7-12 k rays per step once carved
+    lr_final=3e-3,  # was 1e-4 over the run
 )
 
 TEST = NerfParams(

@@ -83,7 +83,7 @@ def test_dynamic_batch_follows_the_sample_target(sphere_dir, tmp_path):
     assert next_batch_rays(400, 400, 4000, 600) == 600  # capped
     splits = load_dataset_dir(sphere_dir)
     cfg = NerfConfig(preset="test", camera_opt="off", threads=1, sampler="occupancy")
-    target = 3000
+    target = 16000  # ~600 rays of ~27 samples (the floor is 256 rays)
     p = resolve_params(cfg).with_(max_iters=60, rays_per_batch=64, target_samples_per_batch=target)
     tr = Trainer(splits.train, cfg, tmp_path, params=p)
     samples = [tr.train_step()["samples"] for _ in range(60)]
