@@ -80,6 +80,9 @@ class CameraConfig(Section):
     cy_px: float = Field(122.0, ge=0.0, description="Principal point y in pixels.")
     dist: tuple[float, float, float, float] = Field((0.0, 0.0, 0.0, 0.0), description="OpenCV distortion k1, k2, p1, p2.")
     mount_pitch_down_rad: float = Field(0.0, ge=-1.6, le=1.6, description="Camera tilt below the body's forward axis.")
+    capture_latency_s: float = Field(
+        0.0, ge=0.0, le=2.0, description="Delay from exposure to the image header's arrival at the host (measure it once per deck and firmware); an image's pose is looked up at header arrival minus this."
+    )
 
     @model_validator(mode="after")
     def _principal_point_inside(self) -> CameraConfig:

@@ -122,6 +122,7 @@ class MissionDaemon:
             session, n_uavs=n, camera=m.camera.intrinsics(), mount_pitch_down_rad=m.camera.mount_pitch_down_rad,
             source=m.positioning, image_budget=m.image_budget, queue_size=f.image_queue_size, spacing_rad=spacing,
             radius_m=float(self.orbit.radius_m), section_of=self.section_of, on_stored=self._on_stored,
+            capture_latency_s=m.camera.capture_latency_s,
         )
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)

@@ -59,8 +59,10 @@ class FrameRecorder:
     def __init__(self, session: Session, *, n_uavs: int, camera: CameraIntrinsics, mount_pitch_down_rad: float,
                  source: str, image_budget: int, queue_size: int, spacing_rad: float, radius_m: float,
                  section_of: Callable[[tuple[float, float, float]], int],
-                 on_stored: Callable[[StoredFrame], None]) -> None:
+                 on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0) -> None:
         self.session = session
+        self.capture_latency_s = capture_latency_s
+        """Exposure-to-header delay of the camera link: a frame's pose is the UAV's at header arrival minus this."""
         self.camera = camera
         self.T_body_cam = body_to_camera_mount(mount_pitch_down_rad)
         self.source = source
@@ -106,7 +108,7 @@ class FrameRecorder:
                 self.session.journal_event("frame_dropped", uav=uav, reason="queue_full", t_wall=frame.t_wall)
 
     def request(self, uav: int, kind: str) -> asyncio.Future[bool]:
-        """Store the next frame whose header arrives after now, whatever the spacing (bootstrap images)."""
+        """Store the next frame exposed after now, whatever the spacing (bootstrap images)."""
         fut: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
         old = self._requests[uav]
         if old is not None and not old[2].done():
@@ -128,12 +130,13 @@ class FrameRecorder:
 
     async def _handle(self, uav: int, frame: CameraFrame, pilot: Pilot, history: PoseHistory) -> None:
         req = self._requests[uav]
-        forced = req is not None and frame.t_header_mono >= req[0] and not req[2].done()
+        forced = req is not None and frame.t_header_mono - self.capture_latency_s >= req[0] and not req[2].done()
         if pilot.state not in CAPTURING:
             return self._skip(uav, "not_capturing")
         if pilot.state == PilotState.BOOTSTRAP and not forced:
             return self._skip(uav, "not_capturing")
-        att = history.attitude_at(frame.t_header_mono)
+        t_exposure_mono = frame.t_header_mono - self.capture_latency_s
+        att = history.attitude_at(t_exposure_mono)
         if att is None:
             return self._skip(uav, "no_pose")
         pos, roll, pitch, yaw = att
@@ -149,11 +152,13 @@ class FrameRecorder:
         quat = tuple(float(v) for v in R_to_quat_xyzw(R))
         pose = FramePose(tuple(float(v) for v in pos), float(yaw), self.source, quat)  # type: ignore[arg-type]
         section = self.section_of(pos)
-        extra: dict[str, Any] = {"state": pilot.state.value, "t_header_mono": round(frame.t_header_mono, 4)}
+        extra: dict[str, Any] = {"state": pilot.state.value, "t_header_mono": round(frame.t_header_mono, 4),
+                                 "capture_latency_s": self.capture_latency_s}
         if forced:
             extra["bootstrap"] = req[1]  # type: ignore[index]
         try:
-            rec = await asyncio.to_thread(self.session.add_frame, uav=uav, image=frame.image, t_capture=frame.t_wall,
+            rec = await asyncio.to_thread(self.session.add_frame, uav=uav, image=frame.image,
+                                          t_capture=frame.t_wall - self.capture_latency_s,
                                           camera=self.camera, pose=pose, section=section, **extra)
         except Exception as e:  # disk full, encoder failure: counted and journaled, never silent
             self.reserved -= 1

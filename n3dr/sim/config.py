@@ -38,6 +38,9 @@ class SimConfig(Section):
     scene: str = Field("printed", description="Scene name (printed, spot, tall, stack, rock) or path to a mesh file.")
     seed: int = Field(0, description="Seed of every random process in the lab (noise, faults, textures).")
     camera_rate_hz: float = Field(5.0, gt=0.0, le=60.0, description="Frames per second each simulated AI-deck streams.")
+    camera_latency_s: float = Field(
+        0.3, ge=0.0, le=2.0, description="Fixed delay from a frame's exposure to its image header leaving the simulated AI-deck (readout, GAP8 to ESP32 hand-off), simulation seconds; frames rendered too late for it are not sent. The host's camera.capture_latency_s should match it."
+    )
     camera_format: Literal["raw", "jpeg"] = Field("raw", description="Image payload format of the simulated streamer.")
     camera_pitch_down_rad: float = Field(0.0, ge=-1.6, le=1.6, description="True camera mount tilt below the body's forward axis (mission.camera holds the calibrated one; a difference simulates a mount error).")
     camera_offset_m: tuple[float, float, float] = Field((0.0, 0.0, 0.0), description="True camera centre in the body frame (x forward, y left, z up), metres.")

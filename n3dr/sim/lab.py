@@ -38,6 +38,9 @@ from n3dr.sim.estimator import Estimator, EstimatorParams
 from n3dr.sim.faults import FaultSchedule
 from n3dr.sim.scenes import ROOM_HALF_M, SimError, load_scene
 
+# how late past its exposure + latency a rendered frame may still leave (event-loop wake-up jitter)
+CAMERA_LATENCY_SLACK_S = 0.03
+
 
 def default_start_positions(n_uavs: int) -> list[tuple[float, float, float]]:
     """UAV 0 at (-1, 0), UAV 1 at (1, 0) (as configs/sim.toml); more on a 1.5 m circle."""
@@ -83,6 +86,8 @@ class CameraStats:
     frames_sent: int = 0
     frames_corrupted: int = 0
     frames_truncated: int = 0
+    frames_busy: int = 0  # captures skipped: the renderer was still busy with the previous frame
+    frames_overrun: int = 0  # rendered too late for the fixed exposure-to-header latency: not sent
     clients: int = 0
     rejected_clients: int = 0
 
@@ -101,6 +106,7 @@ class _Camera:
         self.frame_index = 0
         self.disconnected_by_fault = False
         self.task: asyncio.Task | None = None
+        self._rendering: asyncio.Future | None = None
 
     async def on_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         if self.writer is not None or (self.disconnected_by_fault and self.lab.faults.cfg.camera_disconnect_at_s is not None
@@ -147,34 +153,81 @@ class _Camera:
                             optical_blur_sigma_px=self.lab.sim.optical_blur_sigma_px)
 
     async def run(self) -> None:
+        """Capture at ``camera_rate_hz``; each frame's header leaves ``camera_latency_s`` after its exposure.
+
+        The real streamer's exposure-to-header delay is fixed by the hardware (sensor readout, GAP8 →
+        ESP32 hand-off), so the host can subtract it (``camera.capture_latency_s``). Rendering here
+        takes a variable time instead, so the lab holds each frame until its exposure time plus the
+        latency: a render that overruns that moment is not sent (``frames_overrun``), and a capture
+        that finds the renderer still busy is skipped (``frames_busy``), like a streamer falling
+        behind — the lab never lets its own CPU load show up as a pose error of the host's.
+        """
+        lab = self.lab
+        period_s = 1.0 / lab.sim.camera_rate_hz
+        outbox: asyncio.Queue = asyncio.Queue(maxsize=8)
+        sender = asyncio.create_task(self._send_loop(outbox))
+        try:
+            next_t = lab.sim_time_s()
+            while True:
+                await lab.sleep_until_sim(next_t)
+                next_t += period_s
+                t = lab.sim_time_s()
+                if t > next_t:  # fell behind (slow event loop): no burst of catch-up frames
+                    next_t = t + period_s
+                frame = self._capture(t)
+                if frame is None:
+                    continue
+                try:
+                    outbox.put_nowait(frame)
+                except asyncio.QueueFull:
+                    self.stats.frames_busy += 1
+                    frame[0].cancel()
+        finally:
+            sender.cancel()
+
+    def _capture(self, t: float) -> tuple | None:
+        """Expose now: snapshot the true pose and start rendering it; None when no frame is taken."""
+        lab, i = self.lab, self.i
+        if lab.faults.camera_disconnect_due(i, t) and not self.disconnected_by_fault:
+            self.disconnected_by_fault = True
+            lab.event("camera_disconnect", uav=i)
+            if self.writer is not None:
+                self.writer.close()
+                self.writer = None
+        if self.writer is None or lab.faults.camera_stalled(i, t):
+            return None
+        if self._rendering is not None and not self._rendering.done():
+            self.stats.frames_busy += 1
+            return None
+        fw = lab.firmware[i]
+        T_world_cam = lab.true_T_world_cam(i)
+        pos = fw.veh.pos_m.copy()
+        vel, yaw_rate = fw.veh.vel_mps.copy(), fw.veh.yaw_rate_rps
+        fut = asyncio.get_running_loop().run_in_executor(self.pool, self._render, T_world_cam, vel, yaw_rate)
+        self._rendering = fut
+        return fut, t, time.time(), pos, T_world_cam
+
+    async def _send_loop(self, outbox: asyncio.Queue) -> None:
         from n3dr.sim.aideck import corrupt_bytes, encode_image, frame_packets
 
         lab, i = self.lab, self.i
-        loop = asyncio.get_running_loop()
-        period_s = 1.0 / lab.sim.camera_rate_hz
-        next_t = lab.sim_time_s()
         while True:
-            await lab.sleep_until_sim(next_t)
-            next_t += period_s
-            t = lab.sim_time_s()
-            if t > next_t:  # fell behind (slow render): drop frames like the real streamer, no burst
-                next_t = t + period_s
-            if lab.faults.camera_disconnect_due(i, t) and not self.disconnected_by_fault:
-                self.disconnected_by_fault = True
-                lab.event("camera_disconnect", uav=i)
-                if self.writer is not None:
-                    self.writer.close()
-                    self.writer = None
-            w = self.writer
-            if w is None or lab.faults.camera_stalled(i, t):
-                continue
-            fw = lab.firmware[i]
-            T_world_cam = lab.true_T_world_cam(i)
-            pos = fw.veh.pos_m.copy()
-            vel, yaw_rate = fw.veh.vel_mps.copy(), fw.veh.yaw_rate_rps
-            t_capture_wall = time.time()
-            img = await loop.run_in_executor(self.pool, self._render, T_world_cam, vel, yaw_rate)
+            fut, t_exposure, t_capture_wall, pos, T_world_cam = await outbox.get()
+            try:
+                img = await fut
+            except asyncio.CancelledError:
+                if fut.cancelled():
+                    continue
+                raise
             data, code = encode_image(img, mode=lab.camera.mode, fmt=lab.sim.camera_format, jpeg_quality=lab.sim.jpeg_quality)
+            t_header = t_exposure + lab.sim.camera_latency_s
+            if lab.sim_time_s() > t_header + CAMERA_LATENCY_SLACK_S:
+                self.stats.frames_overrun += 1
+                continue
+            await lab.sleep_until_sim(t_header)
+            w = self.writer
+            if w is None:
+                continue
             truncate = None
             fault = None
             if lab.faults.truncate_frame(i, self.rng):
@@ -186,8 +239,7 @@ class _Camera:
                 fault = "corrupted"
                 self.stats.frames_corrupted += 1
             pkts = frame_packets(data, img.shape[1], img.shape[0], code, truncate_to=truncate)
-            if self.writer is not w:
-                continue
+            t_send = time.time()
             try:
                 w.write(b"".join(pkts))
                 await asyncio.wait_for(w.drain(), timeout=2.0)
@@ -196,9 +248,8 @@ class _Camera:
                     self.writer = None
                 w.close()
                 continue
-            t_send = time.time()
             self.stats.frames_sent += 1
-            lab.record_truth_frame(i, self.frame_index, t_send, t_capture_wall, t, pos, T_world_cam, fault, img)
+            lab.record_truth_frame(i, self.frame_index, t_send, t_capture_wall, t_exposure, pos, T_world_cam, fault, img)
             self.frame_index += 1
 
 

@@ -107,8 +107,9 @@ def test_camera_stall_window(make_lab):
     t0_wall, t0_sim = time.monotonic(), lab.sim_time_s()
     hdrs = _headers(_read_cpx_stream(sock, 2.6))
     sock.close()
-    ts = np.array([t - t0_wall + t0_sim for t, _ in hdrs])
-    assert ((ts > 0.9) & (ts < 1.75)).sum() == 0  # nothing during the stall (+ render time margin)
+    # each header leaves a fixed camera_latency_s after its exposure: subtract it to get exposure times
+    ts = np.array([t - t0_wall + t0_sim - lab.sim.camera_latency_s for t, _ in hdrs])
+    assert ((ts > 0.85) & (ts < 1.75)).sum() == 0  # nothing exposed during the stall (+ one frame period)
     assert (ts < 0.8).sum() >= 3 and (ts > 1.9).sum() >= 3  # 10 fps around it
 
 
