@@ -14,12 +14,15 @@ source) it was asked for:
    poses — the same prior poses near-RT SfM starts from — so no SfM runs inside the loop.
 2. **Near-RT** — pycolmap incremental mapping of the chosen images from their features and
    matches, with the UAV positions as priors (metric, world frame): the SfM sparse cloud.
-3. **Poses** for the non-RT phase — ``sfm``: the registered images' SfM poses; ``fused``:
-   :func:`cell_poses` (the fusion API's job; see its docstring for the stand-in in use).
+3. **Poses** for the non-RT phase — the fusion package's :func:`n3dr.fusion.fuse.fuse_frames`
+   on the chosen images and the cell's near-RT reconstruction (:func:`cell_poses`): ``sfm`` the
+   registered images' SfM poses after the fusion's Sim3, ``fused`` a pose for every image.
 4. **Non-RT** — :func:`reconstruct_nonrt`: the dense reconstruction from the chosen images and
    poses (see its docstring for the stand-in in use).
-5. **Scores** — :func:`n3dr.evaluate.report.evaluate_clouds` against the true object surface,
-   both clouds cropped to the object's box plus a margin.
+5. **Scores** — :func:`_metrics_row`: the cloud cropped to the object's box plus a coarse
+   margin (the positioning bias shifts the whole world-frame cloud), aligned to the true object
+   surface, cropped to the box plus ``crop_margin_m``, then
+   :func:`n3dr.evaluate.report.evaluate_clouds`.
 """
 
 from __future__ import annotations
@@ -39,6 +42,9 @@ __all__ = ["CellResult", "CellSettings", "CellSpec", "run_cell", "select_viewpoi
 STRATEGIES = ("static", "algorithm1", "gain")
 PHASES = ("near-rt", "non-rt")
 POSE_SOURCES = ("sfm", "fused")
+PROTOCOL = 2
+"""Version of what a cell measures, part of the experiment's settings hash (a finished cell of an
+older protocol is redone, not resumed). 2: poses from :func:`n3dr.fusion.fuse.fuse_frames`; the tight crop after the alignment."""
 
 
 @dataclass(frozen=True)
@@ -62,6 +68,7 @@ class CellSettings:
     seed_fraction: float = 0.4
     step_images: int = 4
     crop_margin_m: float = 0.03
+    coarse_margin_m: float = 0.15
     reference_points: int = 30_000
     evaluation: dict[str, Any] = field(default_factory=dict)
     """Overrides of :class:`~n3dr.evaluate.config.EvaluationConfig` (e.g. fewer render views)."""
@@ -274,28 +281,58 @@ def near_rt_sfm(pool: Pool, images: list[PoolImage], matches: dict, work: Path) 
     return solve_from_scratch(db_path, pool.session / "images", work / "sparse", cfg, refine_intrinsics=False, use_priors=True)
 
 
-def cell_poses(pool: Pool, images: list[PoolImage], rec: Any, source: str) -> dict[str, np.ndarray]:
-    """Camera poses (OpenCV ``T_world_cam``) of the chosen images for the non-RT phase.
+def pool_frames(pool: Pool, images: list[PoolImage]) -> tuple[list[Any], list[str]]:
+    """The pool session's frame records of ``images`` in capture order, and their SfM keys."""
+    from n3dr.fusion.sfm import image_key
+    from n3dr.session import Session
 
-    ``sfm``: the registered images' SfM poses (unregistered images are dropped). ``fused``: the
-    fusion API's poses. **Stand-in** until ``n3dr.fusion.fuse_session`` (interface 5) is merged:
-    SfM poses where the image registered, the UAV pose (positioning + camera mount) where it did
-    not — the pose substitution of the design card without its refit of the similarity. Swap to
-    ``{f.file: f.T_world_cam for f in fuse_session(pool.session, pose_source=source,
-    model_dir=...).frames}`` here.
+    session = Session.open(pool.session)
+    recs, _ = session.read_frames()
+    want = {im.key for im in images}
+    by_key = {image_key(session, r.file): r for r in recs}
+    missing = want - by_key.keys()
+    if missing:
+        raise ValueError(f"{pool.session}: frames.jsonl has no record of {sorted(missing)[:3]}")
+    chosen = sorted((by_key[k] for k in want), key=lambda r: (r.t_capture, r.uav, r.index))
+    return chosen, [image_key(session, r.file) for r in chosen]
+
+
+def cell_poses(pool: Pool, images: list[PoolImage], rec: Any, source: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Camera poses (OpenCV ``T_world_cam``, by image key) of the chosen images for the non-RT phase,
+    and what the fusion did (``fusion_*`` columns of the row).
+
+    The fusion package's own code (:func:`n3dr.fusion.fuse.fuse_frames`) on the chosen images'
+    frame records and the cell's near-RT reconstruction ``rec``, with the default
+    :class:`~n3dr.fusion.config.FusionConfig` and the pool session's camera mount: a robust
+    Sim3 of the SfM centres onto the UAV camera positions (alternating with the mount estimate),
+    then ``sfm``: the aligned SfM pose of every registered image (unregistered ones are dropped);
+    ``fused``: the aligned SfM pose where SfM registered the image and agrees with the UAV track
+    (or the UAV track glitched), else the UAV pose ∘ the estimated mount corrected by the same
+    UAV's local SfM-vs-UAV offset. A fusion that cannot align (too few registered images with a
+    UAV position) leaves ``sfm`` without poses and ``fused`` with the UAV poses.
     """
-    from n3dr.nearrt.colmap import T_world_cam_of
+    from n3dr.fusion.fuse import configured_mount, fuse_frames
+    from n3dr.fusion.sim3 import FusionError
+    from n3dr.session import Session
 
-    sfm = {}
-    if rec is not None:
-        for iid in rec.reg_image_ids():
-            im = rec.image(iid)
-            sfm[im.name] = T_world_cam_of(im)
-    if source == "sfm":
-        return {im.key: sfm[im.key] for im in images if im.key in sfm}
-    if source == "fused":
-        return {im.key: sfm.get(im.key, im.T_world_cam_uav) for im in images}
-    raise ValueError(f"unknown pose source {source!r}")
+    if source not in POSE_SOURCES:
+        raise ValueError(f"unknown pose source {source!r}")
+    recs, keys = pool_frames(pool, images)
+    mount0 = configured_mount(Session.open(pool.session))
+    note: dict[str, Any] = {"fusion_alignment": "none", "fusion_scale": float("nan"), "fusion_from_uav": 0,
+                            "fusion_outliers": 0, "fusion_error": ""}
+    try:
+        fp = fuse_frames(recs, keys, rec, mount0=mount0, pose_source=source)  # type: ignore[arg-type]
+    except FusionError as e:
+        note["fusion_error"] = e.message
+        if source == "sfm":
+            return {}, note
+        fp = fuse_frames(recs, keys, None, mount0=mount0, pose_source=source)  # type: ignore[arg-type]
+    n = fp.counts()
+    note.update(fusion_alignment=fp.alignment, fusion_scale=float(fp.sim3.scale) if fp.alignment != "none" else float("nan"),
+                fusion_from_uav=n["uav"], fusion_outliers=n["outliers"])
+    key_of = dict(zip((r.file for r in recs), keys, strict=True))
+    return {key_of[f]: T for f, T in fp.poses().items()}, note
 
 
 def reconstruct_nonrt(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray], matches: dict,
@@ -323,18 +360,35 @@ def _crop(points: np.ndarray, box: tuple[np.ndarray, np.ndarray], margin: float)
     return points[np.all((points >= lo) & (points <= hi), axis=1)] if len(points) else points
 
 
-def _metrics_row(cloud: np.ndarray, ref: np.ndarray, ev_cfg) -> dict[str, Any]:
+def _metrics_row(cloud: np.ndarray, ref: np.ndarray, ev_cfg, box: tuple[np.ndarray, np.ndarray],
+                 settings: CellSettings) -> dict[str, Any]:
+    """Scores of a world-frame ``cloud`` against ``ref``: cropped to the object box + ``coarse_margin_m``
+    (room for the positioning system's bias: the whole cloud is shifted with the UAV positions it was
+    placed by), aligned to ``ref`` with ``ev_cfg.registration``, cropped again to the box +
+    ``crop_margin_m`` and scored (:func:`~n3dr.evaluate.report.evaluate_clouds`, which refines the
+    alignment of the tight crop)."""
+    from n3dr.evaluate.align import align_similarity, apply_similarity
     from n3dr.evaluate.report import evaluate_clouds
 
     nan = float("nan")
-    row: dict[str, Any] = {"points": int(len(cloud))}
     keys = ["hausdorff_m", "wasserstein_m", "chamfer_m", "psnr", "ssim", "lpips"]
     for t in ev_cfg.thresholds_m:
         keys += [f"accuracy_{t:g}", f"completeness_{t:g}", f"fscore_{t:g}"]
-    if len(cloud) < 20:
+    coarse = _crop(cloud, box, max(settings.coarse_margin_m, settings.crop_margin_m))
+    row: dict[str, Any] = {"points_coarse": int(len(coarse)), "align_shift_m": nan}
+    tight = coarse
+    if len(coarse) >= 20 and ev_cfg.registration != "none":
+        res = align_similarity(coarse, ref, seed=ev_cfg.seed, use_fgr=ev_cfg.registration == "fgr+icp")
+        aligned = apply_similarity(res.T, coarse)
+        row["align_shift_m"] = float(np.linalg.norm(np.mean(aligned - coarse, axis=0)))
+        tight = _crop(aligned, box, settings.crop_margin_m)
+    elif ev_cfg.registration == "none":
+        tight = _crop(coarse, box, settings.crop_margin_m)
+    row["points"] = int(len(tight))
+    if len(tight) < 20:
         row.update({k: nan for k in keys}, status="too few points")
         return row
-    m, _ = evaluate_clouds(cloud, ref, ev_cfg, keep_renders=0)
+    m, _ = evaluate_clouds(tight, ref, ev_cfg, keep_renders=0)
     row.update(hausdorff_m=m["hausdorff"]["symmetric_m"], wasserstein_m=m["wasserstein"]["value_m"],
                chamfer_m=m["chamfer"]["mean_m"], psnr=m["psnr"]["mean"], ssim=m["ssim"]["mean"], lpips=m["lpips"]["mean"],
                status="ok")
@@ -366,13 +420,15 @@ def run_cell(pool: Pool, spec: CellSpec, settings: CellSettings, work_dir: Path)
             "images_uav0": sum(im.uav == 0 for im in images), "planning_steps": len(log),
             "stopped_early": bool(log and log[-1].get("terminate", False)), "registered": n_reg}
     for phase, source in settings.combos:
+        note = {"fusion_alignment": "", "fusion_scale": float("nan"), "fusion_from_uav": 0, "fusion_outliers": 0,
+                "fusion_error": ""}
         if phase == "near-rt":
             cloud = (np.array([p.xyz for p in rec.points3D.values()]) if rec is not None and rec.num_points3D() else np.zeros((0, 3)))
             n_posed = n_reg
         else:
-            poses = cell_poses(pool, images, rec, source)
+            poses, note = cell_poses(pool, images, rec, source)
             cloud = reconstruct_nonrt(pool, images, poses, matches, kp_cache, settings)
             n_posed = len(poses)
-        cloud = _crop(cloud, pool.object_box_m, settings.crop_margin_m)
-        rows.append({**base, "phase": phase, "poses": source, "posed": n_posed, **_metrics_row(cloud, ref, ev_cfg)})
+        rows.append({**base, "phase": phase, "poses": source, "posed": n_posed, **note,
+                     **_metrics_row(cloud, ref, ev_cfg, pool.object_box_m, settings)})
     return CellResult(spec, rows, [im.key for im in images], log, time.perf_counter() - t0)

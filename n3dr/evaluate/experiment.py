@@ -86,7 +86,9 @@ class CellSection(_M):
         description="(phase, pose source) rows every cell produces.")
     seed_fraction: float = Field(0.4, gt=0.0, le=1.0, description="Dynamic strategies: share of the budget flown as a static seed.")
     step_images: int = Field(4, ge=1, description="Dynamic strategies: images per UAV per planner decision.")
-    crop_margin_m: float = Field(0.03, ge=0.0, description="Clouds are cropped to the object box plus this margin.")
+    crop_margin_m: float = Field(0.03, ge=0.0, description="Aligned clouds are cropped to the object box plus this margin before scoring.")
+    coarse_margin_m: float = Field(
+        0.15, ge=0.0, description="World-frame clouds are first cropped to the object box plus this margin (room for the positioning bias, Loco up to ~0.1 m), then aligned.")
     reference_points: int = Field(30_000, ge=1000, description="Reference surface points (seeded subsample of truth/object.ply).")
 
 
@@ -177,11 +179,14 @@ def _cell_settings(spec: ExperimentSpec):
 
     c = spec.cells
     return CellSettings(combos=tuple(tuple(x) for x in c.combos), seed_fraction=c.seed_fraction, step_images=c.step_images,
-                        crop_margin_m=c.crop_margin_m, reference_points=c.reference_points, evaluation=dict(spec.evaluation))
+                        crop_margin_m=c.crop_margin_m, coarse_margin_m=c.coarse_margin_m, reference_points=c.reference_points, evaluation=dict(spec.evaluation))
 
 
 def _settings_hash(spec: ExperimentSpec) -> str:
-    blob = json.dumps({"pool": spec.pool.model_dump(), "cells": spec.cells.model_dump(), "evaluation": spec.evaluation},
+    from n3dr.evaluate.cell import PROTOCOL
+
+    blob = json.dumps({"pool": spec.pool.model_dump(), "cells": spec.cells.model_dump(), "evaluation": spec.evaluation,
+                       "protocol": PROTOCOL},
                       sort_keys=True, default=str).encode()
     return hashlib.sha1(blob).hexdigest()[:12]
 

@@ -12,7 +12,8 @@ from typing import Any
 __all__ = ["write_outputs"]
 
 FIXED = ["cell", "object", "strategy", "uavs", "regions", "budget", "phase", "poses", "images", "images_uav0", "registered",
-         "posed", "planning_steps", "stopped_early", "points", "status", "hausdorff_m", "wasserstein_m", "chamfer_m"]
+         "posed", "fusion_from_uav", "fusion_outliers", "fusion_alignment", "fusion_scale", "fusion_error",
+         "planning_steps", "stopped_early", "points_coarse", "align_shift_m", "points", "status", "hausdorff_m", "wasserstein_m", "chamfer_m"]
 TAIL = ["psnr", "ssim", "lpips"]
 # (key, heading, lower is better, scale, format)
 METRICS = [("psnr", "PSNR ↑", False, 1.0, "{:.2f}"), ("ssim", "SSIM ↑", False, 1.0, "{:.3f}"),

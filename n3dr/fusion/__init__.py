@@ -1,7 +1,8 @@
 """Location-aware fusion: non-RT SfM of a session, Sim3 to the UAV positions, a pose for every image.
 
 Interface 5 of docs/architecture.md: :func:`fuse_session` → :class:`FusionResult` with one
-:class:`FusedFrame` per image taken, and :func:`write_transforms` (the NeRF dataset, interface 6).
+:class:`FusedFrame` per image taken (:func:`fuse_frames` → :class:`FramePoses` for a given list of
+frames and SfM model), and :func:`write_transforms` (the NeRF dataset, interface 6).
 Modules: ``config`` (pydantic only, imported by n3dr.config), ``sim3`` and ``mount`` (pure math),
 ``sfm`` (the session's SfM model through n3dr.nearrt), ``fuse`` (the poses), ``export``
 (transforms.json, world-frame COLMAP model and cloud), ``report`` (figures, report.md) and
@@ -12,11 +13,11 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["FusedFrame", "FusionResult", "fuse_session", "write_transforms"]
+__all__ = ["FramePoses", "FusedFrame", "FusionResult", "fuse_frames", "fuse_session", "write_transforms"]
 
 
 def __getattr__(name: str) -> Any:
-    if name in ("FusedFrame", "FusionResult", "fuse_session"):
+    if name in ("FramePoses", "FusedFrame", "FusionResult", "fuse_frames", "fuse_session"):
         from n3dr.fusion import fuse
 
         return getattr(fuse, name)

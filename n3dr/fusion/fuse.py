@@ -14,6 +14,11 @@
    ``bias_window_s`` (Loco's slowly drifting bias); ``pose_source`` picks sfm / uav / fused;
 5. the object: ``orbit.json`` (the mission's measured box) and the object's cluster in the
    aligned sparse cloud (:func:`n3dr.planning.orbit.object_box_from_cloud`).
+
+Steps 3-4 are :func:`fuse_frames`: any list of frame records with any SfM model of them (a
+``pycolmap.Reconstruction`` or a :class:`~n3dr.fusion.sfm.SessionModel`), e.g. the chosen
+subset of an experiment cell (:mod:`n3dr.evaluate.cell`); :func:`fuse_session` adds steps 1, 2
+and 5 around it.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -39,6 +44,9 @@ from n3dr.fusion.sim3 import (
 )
 from n3dr.geometry import CameraIntrinsics, body_to_camera_mount, make_T, quat_xyzw_to_R, rpy_to_R
 from n3dr.session import FrameRecord, Session
+
+if TYPE_CHECKING:
+    from n3dr.fusion.sfm import SessionModel
 
 PoseSourceName = Literal["sfm", "uav", "fused"]
 AUTO_THRESHOLD_M = {"optitrack": 0.03, "sim": 0.03, "loco": 0.30}
@@ -62,6 +70,36 @@ class FusedFrame:
     """Registered images: distance between the aligned SfM centre and the UAV-reported camera position."""
     outlier: bool = False
     """Registered, but its aligned SfM centre is farther than the threshold from its UAV position."""
+
+
+@dataclass
+class FramePoses:
+    """What :func:`fuse_frames` found for a list of frames (the object box needs the session: :func:`fuse_session`)."""
+
+    pose_source: PoseSourceName
+    frames: list[FusedFrame]
+    """Capture order; frames without a pose in ``pose_source`` are in ``skipped`` instead."""
+    skipped: list[dict]
+    sim3: Sim3
+    alignment: str
+    residuals_per_uav: dict[int, dict]
+    mount: MountEstimate
+    threshold_m: float
+    positioning: str
+    sparse_points_m: np.ndarray | None
+    """The model's points in the world frame (None when nothing was aligned)."""
+    sparse_colours: np.ndarray | None
+
+    def poses(self) -> dict[str, np.ndarray]:
+        """``file`` (the record's) → ``T_world_cam``."""
+        return {f.file: f.T_world_cam for f in self.frames}
+
+    def counts(self) -> dict[str, int]:
+        """Frames by pose source (``sfm``/``uav``), plus ``outliers`` and ``skipped``."""
+        out = {"sfm": 0, "uav": 0}
+        for f in self.frames:
+            out[f.source] += 1
+        return {**out, "outliers": sum(f.outlier for f in self.frames), "skipped": len(self.skipped)}
 
 
 @dataclass
@@ -243,44 +281,34 @@ def object_box(session: Session, points_m: np.ndarray | None) -> tuple[np.ndarra
 # ----------------------------------------------------------------------------- the whole
 
 
-def fuse_session(session_dir: str | Path, *, pose_source: PoseSourceName = "fused", model_dir: str | Path | None = None,
-                 cfg: FusionConfig | None = None, sfm_cfg=None, work_dir: str | Path | None = None,
-                 log: Callable[[str], None] | None = None) -> FusionResult:
-    """World-frame camera poses for every usable image of a session (interface 5).
+def inlier_threshold_m(cfg: FusionConfig, positioning: str) -> float:
+    """The Sim3 RANSAC inlier distance: ``cfg.inlier_threshold_m``, or by positioning system when ``auto``."""
+    return AUTO_THRESHOLD_M.get(positioning, 0.3) if cfg.inlier_threshold_m == "auto" else float(cfg.inlier_threshold_m)
 
-    ``model_dir``: a COLMAP model to use instead of finding/running one (names relative to
-    ``SESSION/images``). ``work_dir``: where a non-RT SfM run goes (default ``SESSION/nerf/sfm``).
-    ``pose_source="sfm"`` leaves out images SfM did not register (listed in ``skipped``).
-    Raises :class:`FusionError` (one line) when the session has no usable image or no pose can be made.
+
+def fuse_frames(recs: list[FrameRecord], keys: list[str], model: SessionModel | Any | None, *, mount0: np.ndarray,
+                pose_source: PoseSourceName = "fused", cfg: FusionConfig | None = None, positioning: str | None = None,
+                name: str = "frames", log: Callable[[str], None] | None = None) -> FramePoses:
+    """World-frame camera poses of the frames ``recs`` from the SfM model ``model`` (steps 3-4 of the module doc).
+
+    ``recs`` in capture order, ``keys[i]`` the model's image name of ``recs[i]``; ``model`` a
+    :class:`~n3dr.fusion.sfm.SessionModel`, a ``pycolmap.Reconstruction`` or None (nothing
+    registered); ``mount0`` the configured ``T_body_cam``; ``positioning`` picks the automatic
+    inlier threshold (default: the records' most common pose source). Images the model does not
+    hold are unregistered; images without a pose in the chosen source are in ``skipped``.
+    ``name`` prefixes error messages. :func:`fuse_session` is this on a whole session.
     """
-    from n3dr.fusion.sfm import image_key, read_model, session_model
-    from n3dr.nearrt.config import SfmConfig
+    from n3dr.fusion.sfm import SessionModel, model_from_reconstruction
 
     cfg = cfg or FusionConfig()
     log = log or (lambda s: None)
-    t0 = time.perf_counter()
-    session = Session.open(Path(session_dir))
-    recs, skipped, problems = usable_frames(session)
-    n_taken = len(recs) + len(skipped)
-    for p in problems:
-        log(f"session: {p}")
-    if not recs:
-        raise FusionError(f"{session.path}: no usable images ({n_taken} frame records with a readable image)")
-    positioning = _positioning(recs)
-    log(f"session {session.path.name}: {len(recs)} usable of {n_taken} images, positioning {positioning}, pose source {pose_source}")
-    threshold = AUTO_THRESHOLD_M.get(positioning, 0.3) if cfg.inlier_threshold_m == "auto" else float(cfg.inlier_threshold_m)
-    keys = [image_key(session, r.file) for r in recs]
-    timings: dict[str, float] = {"read_s": time.perf_counter() - t0}
-
-    t1 = time.perf_counter()
-    if model_dir is not None:
-        model = read_model(Path(model_dir), "given")
-    else:
-        model = session_model(session, keys, sfm_cfg or SfmConfig(), cfg, Path(work_dir or session.nerf_dir / "sfm"), log=log)
-    timings["sfm_s"] = time.perf_counter() - t1
-
-    t2 = time.perf_counter()
-    mount0 = configured_mount(session)
+    if len(keys) != len(recs):
+        raise ValueError(f"{len(recs)} frame records but {len(keys)} image keys")
+    if model is not None and not isinstance(model, SessionModel):
+        model = model_from_reconstruction(model, None, "given")
+    positioning = positioning or _positioning(recs)
+    threshold = inlier_threshold_m(cfg, positioning)
+    skipped: list[dict] = []
     T_body = [body_pose(r) for r in recs]
     reg_idx = [i for i, k in enumerate(keys) if model is not None and k in model.poses and T_body[i] is not None]
     sim, alignment = Sim3.identity(), "none"
@@ -309,7 +337,7 @@ def fuse_session(session_dir: str | Path, *, pose_source: PoseSourceName = "fuse
     else:
         offsets, times, uavs = np.zeros((0, 3)), np.zeros(0), np.zeros(0, int)
         if pose_source == "sfm":
-            raise FusionError(f"{session.path}: SfM registered no image with a UAV position, so --pose-source sfm has no pose "
+            raise FusionError(f"{name}: SfM registered no image with a UAV position, so --pose-source sfm has no pose "
                               "(use --pose-source uav or fused)")
         log("fusion: SfM registered no image with a UAV position: UAV poses with the configured camera mount")
     # registered images without a UAV position: aligned with the Sim3 as well
@@ -352,15 +380,57 @@ def fuse_session(session_dir: str | Path, *, pose_source: PoseSourceName = "fuse
                 src = "uav"
         frames.append(FusedFrame(r.file, r.uav, T, src, reg, r.index, r.t_capture, r.camera, res_i, outlier))  # type: ignore[arg-type]
     if not frames:
-        raise FusionError(f"{session.path}: none of the {n_taken} images has a pose (no UAV positions, nothing registered)")
+        raise FusionError(f"{name}: none of the {len(recs)} images has a pose (no UAV positions, nothing registered)")
     pts = cols = None
     if model is not None and alignment != "none" and len(model.points_m):
         pts, cols = sim.apply_points(model.points_m), model.colours
-    c, r, bbox, osrc = object_box(session, pts)
+    return FramePoses(pose_source, frames, skipped, sim, alignment, residual, mount, threshold, positioning, pts, cols)
+
+
+def fuse_session(session_dir: str | Path, *, pose_source: PoseSourceName = "fused", model_dir: str | Path | None = None,
+                 cfg: FusionConfig | None = None, sfm_cfg=None, work_dir: str | Path | None = None,
+                 log: Callable[[str], None] | None = None) -> FusionResult:
+    """World-frame camera poses for every usable image of a session (interface 5).
+
+    ``model_dir``: a COLMAP model to use instead of finding/running one (names relative to
+    ``SESSION/images``). ``work_dir``: where a non-RT SfM run goes (default ``SESSION/nerf/sfm``).
+    ``pose_source="sfm"`` leaves out images SfM did not register (listed in ``skipped``).
+    Raises :class:`FusionError` (one line) when the session has no usable image or no pose can be made.
+    """
+    from n3dr.fusion.sfm import image_key, read_model, session_model
+    from n3dr.nearrt.config import SfmConfig
+
+    cfg = cfg or FusionConfig()
+    log = log or (lambda s: None)
+    t0 = time.perf_counter()
+    session = Session.open(Path(session_dir))
+    recs, skipped, problems = usable_frames(session)
+    n_taken = len(recs) + len(skipped)
+    for p in problems:
+        log(f"session: {p}")
+    if not recs:
+        raise FusionError(f"{session.path}: no usable images ({n_taken} frame records with a readable image)")
+    positioning = _positioning(recs)
+    log(f"session {session.path.name}: {len(recs)} usable of {n_taken} images, positioning {positioning}, pose source {pose_source}")
+    keys = [image_key(session, r.file) for r in recs]
+    timings: dict[str, float] = {"read_s": time.perf_counter() - t0}
+
+    t1 = time.perf_counter()
+    if model_dir is not None:
+        model = read_model(Path(model_dir), "given")
+    else:
+        model = session_model(session, keys, sfm_cfg or SfmConfig(), cfg, Path(work_dir or session.nerf_dir / "sfm"), log=log)
+    timings["sfm_s"] = time.perf_counter() - t1
+
+    t2 = time.perf_counter()
+    fp = fuse_frames(recs, keys, model, mount0=configured_mount(session), pose_source=pose_source, cfg=cfg,
+                     positioning=positioning, name=str(session.path), log=log)
+    c, r, bbox, osrc = object_box(session, fp.sparse_points_m)
     timings["fusion_s"] = time.perf_counter() - t2
-    return FusionResult(session.path, pose_source, frames, sim, alignment, residual, mount, c, r, bbox, osrc, n_taken,
-                        skipped, problems, positioning, threshold, model.source if model else "none",
-                        model.model_dir if model else None, pts, cols, timings)
+    return FusionResult(session.path, pose_source, fp.frames, fp.sim3, fp.alignment, fp.residuals_per_uav, fp.mount, c, r,
+                        bbox, osrc, n_taken, skipped + fp.skipped, problems, positioning, fp.threshold_m,
+                        model.source if model else "none", model.model_dir if model else None, fp.sparse_points_m,
+                        fp.sparse_colours, timings)
 
 
 def track_deviation(i: int, recs: list[FrameRecord], centres: dict[int, np.ndarray], side: int = 2) -> float | None:

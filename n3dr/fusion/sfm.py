@@ -30,9 +30,10 @@ from n3dr.session import Session
 class SessionModel:
     """Registered cameras and points of one COLMAP model (its own frame, OpenCV cameras)."""
 
-    model_dir: Path
+    model_dir: Path | None
+    """Where the model is stored (None: an in-memory reconstruction)."""
     source: str
-    """``nearrt`` (reused from ``SESSION/sfm/``), ``offline`` (the replay) or ``offline+scratch``."""
+    """``given`` (handed in), ``nearrt`` (reused from ``SESSION/sfm/``), ``offline`` (the replay) or ``offline+scratch``."""
     poses: dict[str, np.ndarray]
     """Image key (path relative to ``SESSION/images``) → ``T_model_cam`` (4, 4)."""
     points_m: np.ndarray
@@ -65,15 +66,19 @@ def read_model(model_dir: Path, source: str) -> SessionModel:
     """Poses (by image name) and points of the COLMAP model in ``model_dir``."""
     import pycolmap
 
+    return model_from_reconstruction(pycolmap.Reconstruction(str(model_dir)), Path(model_dir), source)
+
+
+def model_from_reconstruction(rec: Any, model_dir: Path | None, source: str) -> SessionModel:
+    """Poses (by image name, ``images/`` prefix dropped) and points of a ``pycolmap.Reconstruction``."""
     from n3dr.nearrt.colmap import T_world_cam_of
 
-    rec = pycolmap.Reconstruction(str(model_dir))
     poses = {_norm_name(rec.image(i).name): T_world_cam_of(rec.image(i)) for i in rec.reg_image_ids()}
     pts = rec.points3D
     P = np.array([p.xyz for p in pts.values()], float).reshape(-1, 3)
     C = np.array([p.color for p in pts.values()], np.uint8).reshape(-1, 3)
     mre = float(rec.compute_mean_reprojection_error()) if len(P) else float("nan")
-    return SessionModel(Path(model_dir), source, poses, P, C, mre)
+    return SessionModel(model_dir, source, poses, P, C, mre)
 
 
 def nearrt_candidates(session: Session) -> list[Path]:

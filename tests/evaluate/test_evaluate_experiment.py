@@ -36,12 +36,20 @@ def test_quick_experiment_writes_every_file(quick_run) -> None:
     rows = list(csv.DictReader((out / "results.csv").open()))
     assert len(rows) == 3 * len(grid)  # (near-RT, sfm), (non-RT, sfm), (non-RT, fused) per cell
     assert {r["cell"] for r in rows} == {c.id for c in grid}
+    # Every row scores, except SfM in the one ill-posed cell: 2 UAVs' static 8 images are 4
+    # azimuths 90 deg apart, each seen from both UAVs' altitudes (they start opposite and capture at
+    # the same azimuths, as the mission's static orbit does), so no image pair across azimuths
+    # shares features and no model of 3 images exists. The fused poses (UAV poses) still
+    # reconstruct it: that row must score.
+    ill = "printed_static_u2_r4_b8"
+    for r in rows:
+        if r["cell"] == ill and r["poses"] == "sfm":
+            assert r["status"] == "too few points" and r["registered"] == "0", r
+        else:
+            assert r["status"] == "ok", r
+        if r["phase"] == "non-rt":  # fused poses every chosen image; sfm only the registered ones
+            assert int(r["posed"]) == (int(r["images"]) if r["poses"] == "fused" else int(r["registered"]))
     ok = [r for r in rows if r["status"] == "ok"]
-    # the quick grid's 8- and 16-image budgets are small enough that SfM sometimes registers
-    # too little: such rows say so; anything else is a bug
-    assert {r["status"] for r in rows} <= {"ok", "too few points"}
-    assert len(ok) >= 0.6 * len(rows)
-    assert all(r["status"] == "ok" for r in rows if r["cell"] == "printed_static_u1_r4_b16")
     for r in ok:  # scores are real numbers in their ranges
         assert 0.0 < float(r["chamfer_m"]) < 0.2
         assert 0.0 <= float(r["fscore_0.01"]) <= 1.0

@@ -151,3 +151,43 @@ def test_daemon_merge_model_is_reused_with_a_global_ba(optitrack_session, tmp_pa
     e = centre_errors(r, read_truth_frames(s))
     assert np.sqrt(np.mean(e**2)) < 0.005
     shutil.rmtree(s / "nerf")
+
+
+def test_fuse_frames_is_fuse_session_and_fuses_any_subset(optitrack_session):
+    """fuse_session is fuse_frames on every usable frame; a chosen subset with its own model gets a pose per image."""
+    import pycolmap
+
+    from n3dr.fusion.fuse import configured_mount, fuse_frames, usable_frames
+    from n3dr.fusion.sfm import image_key
+
+    session = Session.open(optitrack_session)
+    recs, _, _ = usable_frames(session)
+    keys = [image_key(session, r.file) for r in recs]
+    rec = pycolmap.Reconstruction(str(optitrack_session / "sfm" / "final" / "model"))
+    mount0 = configured_mount(session)
+    full = fuse_session(optitrack_session)
+    fp = fuse_frames(recs, keys, rec, mount0=mount0)
+    assert [f.file for f in fp.frames] == [f.file for f in full.frames]
+    for a, b in zip(fp.frames, full.frames, strict=True):
+        assert a.source == b.source and a.registered == b.registered
+        np.testing.assert_allclose(a.T_world_cam, b.T_world_cam, atol=1e-9)
+    np.testing.assert_allclose(fp.sim3.matrix(), full.sim3.matrix(), atol=1e-12)
+
+    # a cell of an experiment: every other image, and a model of its own that lacks three of them
+    sub = list(range(0, len(recs), 2))
+    drop = [keys[i] for i in sub[3:6]]
+    for n in drop:
+        rec.deregister_frame(rec.find_image_with_name(n).frame_id)
+    truth = read_truth_frames(optitrack_session)
+    fp = fuse_frames([recs[i] for i in sub], [keys[i] for i in sub], rec, mount0=mount0)
+    assert [f.file for f in fp.frames] == [recs[i].file for i in sub]
+    by = {f.file: f for f in fp.frames}
+    assert {f.file for f in fp.frames if not f.registered} == {"images/" + n for n in drop}
+    assert all(by["images/" + n].source == "uav" for n in drop)
+    assert fp.counts()["uav"] == 3 and fp.counts()["skipped"] == 0
+    e = np.array([np.linalg.norm(f.T_world_cam[:3, 3] - truth[f.file][:3, 3]) for f in fp.frames])
+    assert e.max() < 0.005, e  # OptiTrack noise 0.3 mm: every pose, SfM or UAV, within 5 mm
+    fs = fuse_frames([recs[i] for i in sub], [keys[i] for i in sub], rec, mount0=mount0, pose_source="sfm")
+    assert len(fs.frames) == len(sub) - 3 and {d["file"] for d in fs.skipped} == {"images/" + n for n in drop}
+    with pytest.raises(FusionError, match="cell: SfM registered no image"):
+        fuse_frames([recs[i] for i in sub], [keys[i] for i in sub], None, mount0=mount0, pose_source="sfm", name="cell")
