@@ -77,6 +77,8 @@ class PoolSection(_M):
     height_px: int = Field(244, ge=48)
     match_offsets_deg: list[float] = Field(default_factory=lambda: [4.0, 8.0, 12.0, 18.0, 25.0, 35.0],
                                            description="Azimuth offsets of the pool images each image is matched against (both sides; see n3dr.evaluate.pool).")
+    match_rule: Literal["window", "offsets"] = Field(
+        "window", description="window: every pair up to the largest offset on a ring (the second one across rings); offsets: the nearest image at each offset.")
     seed: int = 0
 
 
@@ -197,7 +199,7 @@ def _pool_spec(spec: ExperimentSpec, scene: str):
     p = spec.pool
     return PoolSpec(scene=scene, images_per_uav=p.images_per_uav, positioning=p.positioning, camera_mode=p.camera_mode,
                     width_px=p.width_px, height_px=p.height_px, seed=p.seed,
-                    match_offsets_deg=tuple(p.match_offsets_deg))
+                    match_offsets_deg=tuple(p.match_offsets_deg), match_rule=p.match_rule)
 
 
 def cell_job(pool_root: str, cell: dict, settings: dict, work_dir: str) -> dict:

@@ -45,10 +45,16 @@ class PoolSpec:
     height_px: int = 244
     seed: int = 0
     match_offsets_deg: tuple[float, ...] = (4.0, 8.0, 12.0, 18.0, 25.0, 35.0)
-    """Each image is matched against the image nearest each of these azimuth offsets (both sides)
-    on its own ring, and nearest 0 and ± the first two on every other ring and UAV: the baselines
-    a sparse subsample needs (a pool matched only to its nearest neighbours would leave an evenly
-    spaced subsample with no matched pair)."""
+    """``offsets``: each image is matched against the image nearest each of these azimuth offsets
+    (both sides) on its own ring, and nearest 0 and ± the first two on every other ring and UAV.
+    ``window``: against every image within the largest offset on its own ring and within the
+    second one on the other rings and UAV (each grown by half the pool's azimuth step). Either
+    gives the baselines a sparse subsample needs (a pool matched only to its nearest neighbours
+    would leave an evenly spaced subsample with no matched pair)."""
+    match_rule: str = "window"
+    """``window`` (every pair up to the offsets) or ``offsets`` (the nearest image at each offset;
+    the first reduced runs: an evenly spaced subsample whose spacing fell between two offsets lost
+    most of its pairs)."""
 
     def key(self) -> str:
         blob = json.dumps(self.__dict__, sort_keys=True).encode()
@@ -103,13 +109,24 @@ class Pool:
 
 
 def match_partners(images: list[PoolImage], i: int, spec: PoolSpec) -> list[int]:
-    """Indices of the pool images that image ``i`` is matched against (see ``match_offsets_deg``)."""
+    """Indices of the pool images that image ``i`` is matched against (see ``match_offsets_deg``, ``match_rule``)."""
     im = images[i]
     groups: dict[tuple[int, int], list[int]] = {}
     for j, o in enumerate(images):
         if j != i:
             groups.setdefault((o.uav, o.ring), []).append(j)
     out: list[int] = []
+    if spec.match_rule == "window":
+        half_step = math.pi / max(len(groups.get((im.uav, im.ring), [])) + 1, 1)
+        for g, idx in groups.items():
+            own = g == (im.uav, im.ring)
+            limit = math.radians(max(spec.match_offsets_deg) if own else max(spec.match_offsets_deg[:2])) + half_step
+            for j in idx:
+                if abs((images[j].azimuth_rad - im.azimuth_rad + math.pi) % (2 * math.pi) - math.pi) <= limit:
+                    out.append(j)
+        return out
+    if spec.match_rule != "offsets":
+        raise InputError(f"pool.match_rule must be window or offsets, not {spec.match_rule!r}")
     for g, idx in groups.items():
         own = g == (im.uav, im.ring)
         offs = spec.match_offsets_deg if own else (0.0, *spec.match_offsets_deg[:2])
@@ -188,7 +205,7 @@ def build_pool(root: Path, spec: PoolSpec, *, progress=None) -> Pool:
     K = recs[0].camera
     spec_cam = CameraSpec.from_intrinsics(K)
     if progress:
-        progress(f"pool {spec.scene}: matching {len(images)} images at angular offsets {spec.match_offsets_deg}°")
+        progress(f"pool {spec.scene}: matching {len(images)} images ({spec.match_rule}, offsets {spec.match_offsets_deg}°)")
     matches: dict[tuple[str, str], tuple[np.ndarray, Any]] = {}
     ms = MatchSettings(sfm.verify_max_error_px, sfm.verify_min_inliers)
     for i, im in enumerate(images):
@@ -228,7 +245,7 @@ def load_pool(root: Path) -> Pool:
                         tuple(e["position_m"]), float(e["yaw_rad"]), np.asarray(e["T_world_cam_uav"]),
                         np.asarray(e["T_world_cam_true"]), str(root / "features" / e["features"])) for e in d["images"]]
     bbox = np.asarray(d["object_bbox_m"], float)
-    spec = PoolSpec(**{**d["spec"], "match_offsets_deg": tuple(d["spec"]["match_offsets_deg"])})
+    spec = PoolSpec(**{"match_rule": "offsets", **d["spec"], "match_offsets_deg": tuple(d["spec"]["match_offsets_deg"])})
     return Pool(spec, root, root / "session", images, CameraIntrinsics.from_dict(d["camera"]),
                 OrbitPlan.from_dict(d["orbit"]), (bbox[0], bbox[1]))
 
