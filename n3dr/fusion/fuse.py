@@ -281,6 +281,37 @@ def object_box(session: Session, points_m: np.ndarray | None) -> tuple[np.ndarra
 # ----------------------------------------------------------------------------- the whole
 
 
+def uav_positions(recs: list[FrameRecord], T_body: list[np.ndarray | None], mount: Any) -> np.ndarray:
+    """(N, 3) camera centres the positioning system gives each frame (NaN rows without a UAV pose)."""
+    out = np.full((len(recs), 3), np.nan)
+    for i, T in enumerate(T_body):
+        if T is not None:
+            out[i] = (T @ mount.T_body_cam)[:3, 3]
+    return out
+
+
+def stamp_lags_s(recs: list[FrameRecord], reg_idx: list[int], offsets_m: np.ndarray, inliers: np.ndarray,
+                 centres_m: np.ndarray) -> dict[int, float | None]:
+    """Per UAV, the lag of the image stamps behind the exposures that the aligned residuals show
+    (:mod:`n3dr.fusion.timing`; velocities from all of that UAV's positioned frames)."""
+    from n3dr.fusion.timing import stamp_lag_s, velocities_mps
+
+    t = np.array([r.t_capture for r in recs], float)
+    uav = np.array([r.uav for r in recs])
+    vel = np.full((len(recs), 3), np.nan)
+    for k in set(uav.tolist()):
+        idx = np.where((uav == k) & np.isfinite(centres_m[:, 0]))[0]
+        idx = idx[np.argsort(t[idx], kind="stable")]
+        if len(idx) >= 2:
+            vel[idx] = velocities_mps(t[idx], centres_m[idx])
+    reg = np.asarray(reg_idx, int)
+    out: dict[int, float | None] = {}
+    for k in set(uav[reg].tolist()):
+        m = (uav[reg] == k) & inliers
+        out[k] = stamp_lag_s(offsets_m[m], vel[reg[m]])
+    return out
+
+
 def inlier_threshold_m(cfg: FusionConfig, positioning: str) -> float:
     """The Sim3 RANSAC inlier distance: ``cfg.inlier_threshold_m``, or by positioning system when ``auto``."""
     return AUTO_THRESHOLD_M.get(positioning, 0.3) if cfg.inlier_threshold_m == "auto" else float(cfg.inlier_threshold_m)
@@ -329,8 +360,9 @@ def fuse_frames(recs: list[FrameRecord], keys: list[str], model: SessionModel | 
         pred = (Tb @ mount.T_body_cam)[:, :3, 3]
         res = np.linalg.norm(T_w[:, :3, 3] - pred, axis=1)
         inl = res < threshold
+        lag = stamp_lags_s(recs, reg_idx, T_w[:, :3, 3] - pred, inl, uav_positions(recs, T_body, mount))
         for k in sorted(set(u.tolist())):
-            residual[k] = residual_stats(res[u == k], inl[u == k])
+            residual[k] = residual_stats(res[u == k], inl[u == k]) | {"stamp_lag_s": lag.get(k)}
         for j, i in enumerate(reg_idx):
             T_aligned[i] = T_w[j]
         offsets, times, uavs = (T_w[:, :3, 3] - pred)[inl], np.array([recs[i].t_capture for i in reg_idx])[inl], u[inl]

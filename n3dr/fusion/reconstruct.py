@@ -25,6 +25,9 @@ from rich.console import Console
 
 from n3dr.fusion.sim3 import FusionError
 
+STAMP_LAG_WARN_S = 0.05
+"""A stamp lag this large (≈ 1 cm at the orbit's speed) is worth a warning."""
+
 
 def is_session(path: Path) -> bool:
     """A session folder (frames.jsonl or journal.jsonl), as opposed to a NeRF dataset folder."""
@@ -67,6 +70,11 @@ def reconstruct_session(session_dir: Path, config: Any, out_dir: Path | None = N
     log(f"fusion: {len(result.frames)}/{result.n_taken} images posed ({by_src}), alignment {result.alignment}, "
         f"scale {result.sim3.scale:.4f}; residual RMSE {res or 'n/a'}; object {result.object_source}, "
         f"radius {result.object_radius_m:.2f} m")
+    lags = {k: v.get("stamp_lag_s") for k, v in result.residuals_per_uav.items()}
+    if any(v is not None and abs(v) >= STAMP_LAG_WARN_S for v in lags.values()):
+        log("fusion: warning: image stamps lag the exposures by " + ", ".join(
+            f"UAV {k}: {1000 * v:+.0f} ms" for k, v in lags.items() if v is not None)
+            + " — add it to mission.camera.capture_latency_s for the next flight")
     for w in result.mount.warnings:
         log(f"fusion: warning: {w}")
     log(f"dataset: {n_train} training / {n_test} held-out images → {ds}")

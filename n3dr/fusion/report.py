@@ -169,11 +169,15 @@ def write_report(result: FusionResult, metrics: dict, out_dir: Path) -> Path:
         "## Alignment", "",
         f"Similarity SfM → world by **{result.alignment}**: scale {result.sim3.scale:.5f}, translation "
         f"{np.round(result.sim3.t, 4).tolist()} m, inlier threshold {100 * result.threshold_m:.0f} cm.", "",
-        "| UAV | images | inliers | RMSE (cm) | median (cm) | max (cm) |", "|---|---|---|---|---|---|",
+        "| UAV | images | inliers | RMSE (cm) | median (cm) | max (cm) | stamp lag (ms) |", "|---|---|---|---|---|---|---|",
     ]
     for k, v in result.residuals_per_uav.items():
+        lag = v.get("stamp_lag_s")
         lines.append(f"| {k} | {v['n']} | {v['inliers']} | {100 * (v['rmse_m'] or 0):.2f} | {100 * (v['median_m'] or 0):.2f} | "
-                     f"{100 * (v['max_m'] or 0):.2f} |")
+                     f"{100 * (v['max_m'] or 0):.2f} | {'n/a' if lag is None else f'{1000 * lag:+.0f}'} |")
+    lines += ["", "Stamp lag: how late the image stamps are behind the exposures, from the residuals of the moving "
+              "images (positive: add it to `mission.camera.capture_latency_s`; n/a: too little motion; a lag "
+              "that is the same for a whole constant-speed orbit looks like a rotation, which the similarity absorbs)."]
     m = result.mount
     off = "estimated" if m.offset_estimated else f"configured; the positions scatter {100 * m.offset_spread_m:.1f} cm, too much to estimate it"
     lines += ["", f"Camera mount ({m.source}): offset {np.round(m.T_body_cam[:3, 3] * 100, 2).tolist()} cm in the body frame ({off}); "
