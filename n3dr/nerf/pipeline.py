@@ -104,9 +104,12 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
             with torch.no_grad():
                 small.rays.poses.copy_(cam_opt.apply(tr.data.rays.poses[views], torch.tensor(views, device=tr.device)))
         stats: dict = {}
+        # the object's box when the dataset declares one (a session: the mission's object); else the
+        # multi-view check drops the fog (on the lab's room: accuracy at 1 cm 0.39 raw, 0.58 checked,
+        # 0.985 cropped; the check on top of the crop cost completeness for nothing, docs/nerf.md)
+        box = object_box_norm(splits.train.meta, tr.norm)
         P, C, eyes = E.depth_point_cloud(tr.model, small.rays, small.hw, list(range(len(views))), None,
-                                         cams=small.intrinsics, box=object_box_norm(splits.train.meta, tr.norm),
-                                         stats=stats)
+                                         cams=small.intrinsics if box is None else None, box=box, stats=stats)
         metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(eyes), run_dir)
         metrics["export"].update(stats)
     E.write_json(run_dir / "metrics.json", metrics)

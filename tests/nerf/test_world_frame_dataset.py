@@ -69,7 +69,7 @@ def test_reconstruct_exports_in_the_world_frame(tmp_path):
     torch.set_num_threads(1)
     d = _to_world_frame(write_sphere_dataset(tmp_path / "d", n_train=8, n_test=1, width_px=24, height_px=24))
     cfg = NerfConfig(preset="test", camera_opt="off", threads=1, max_iters=300, export_video=False, point_cloud_views=4,
-                     export_scale=1.0)  # 24-px renders: at 12 px the depth checks between views are too coarse
+                     export_scale=1.0)  # 24-px renders
     run = tmp_path / "run"
     m = reconstruct(d, cfg, run, lpips_net=None)
     assert m["export"].get("points", 0) > 50, m["export"]
@@ -81,6 +81,6 @@ def test_reconstruct_exports_in_the_world_frame(tmp_path):
     assert len(pts) > 50
     r = np.linalg.norm(pts - OFFSET_M, axis=1)
     # a 300-step, 24-px NeRF: its surface within 10 cm of the 0.3 m sphere, far from the origin (1.8 m away).
-    # Its density is soft (median depths reach up to 15 cm into the sphere); the multi-view filter drops
-    # the fog outside it that used to balance the median (0.22 m kept, raw 0.24 m with 10 % beyond 0.44 m)
+    # Its density is soft (median depths reach up to 15 cm into the sphere); the crop to the declared object
+    # box drops the fog outside it that used to balance the median (raw: 0.24 m, 10 % beyond 0.44 m)
     assert abs(np.median(r) - 0.3) < 0.1, np.median(r)
