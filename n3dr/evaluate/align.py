@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from n3dr.evaluate.cloud import as_points
 
-__all__ = ["AlignResult", "align_similarity", "apply_similarity", "pca_frame"]
+__all__ = ["AlignResult", "align_similarity", "apply_similarity", "pca_frame", "rigid_prealign"]
 
 ICP_SCALES = (0.05, 0.02, 0.01)
 """ICP correspondence distances, fractions of the reference's bounding-box diagonal."""
@@ -124,6 +124,31 @@ def _icp(src, tgt, T0: np.ndarray, diag: float) -> np.ndarray:
     T = T0
     for frac in ICP_SCALES:
         res = reg.registration_icp(src, tgt, frac * diag, T, reg.TransformationEstimationPointToPoint(with_scaling=True),
+                                   reg.ICPConvergenceCriteria(max_iteration=40, relative_fitness=1e-7, relative_rmse=1e-7))
+        T = np.asarray(res.transformation)
+    return T
+
+
+def rigid_prealign(recon_m: np.ndarray, reference_m: np.ndarray, *, fractions: tuple[float, ...] = (0.15, 0.05, 0.02),
+                   max_points: int = 6000, seed: int = 0) -> np.ndarray:
+    """Rigid (no scale) point-to-point ICP from the identity, correspondence distances ``fractions`` of the
+    reference's diagonal: (4, 4) ``T`` taking a metric, roughly placed ``recon_m`` onto ``reference_m``.
+
+    For a world-frame reconstruction shifted by a positioning bias and mixed with clutter around the
+    object (a crop with room for the bias): a scaled alignment shrinks such a cloud onto the
+    object (the experiment's coarse crops came out at scale 0.80–0.86), a rigid one cannot."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    rec = as_points(recon_m, "reconstruction")
+    ref = as_points(reference_m, "reference")
+    rng = np.random.default_rng(seed)
+    diag = float(np.linalg.norm(ref.max(0) - ref.min(0)))
+    src = _to_pcd(_downsample(rec, diag / 100.0, max_points, rng))
+    tgt = _to_pcd(_downsample(ref, diag / 100.0, max_points, rng))
+    T = np.eye(4)
+    for frac in fractions:
+        res = reg.registration_icp(src, tgt, frac * diag, T, reg.TransformationEstimationPointToPoint(with_scaling=False),
                                    reg.ICPConvergenceCriteria(max_iteration=40, relative_fitness=1e-7, relative_rmse=1e-7))
         T = np.asarray(res.transformation)
     return T

@@ -42,9 +42,10 @@ __all__ = ["CellResult", "CellSettings", "CellSpec", "run_cell", "select_viewpoi
 STRATEGIES = ("static", "algorithm1", "gain")
 PHASES = ("near-rt", "non-rt")
 POSE_SOURCES = ("sfm", "fused")
-PROTOCOL = 2
+PROTOCOL = 3
 """Version of what a cell measures, part of the experiment's settings hash (a finished cell of an
-older protocol is redone, not resumed). 2: poses from :func:`n3dr.fusion.fuse.fuse_frames`; the tight crop after the alignment."""
+older protocol is redone, not resumed). 2: poses from :func:`n3dr.fusion.fuse.fuse_frames`, the
+tight crop after the alignment; 3: a rigid pre-alignment of the coarse crop (a scaled one shrank it)."""
 
 
 @dataclass(frozen=True)
@@ -364,10 +365,11 @@ def _metrics_row(cloud: np.ndarray, ref: np.ndarray, ev_cfg, box: tuple[np.ndarr
                  settings: CellSettings) -> dict[str, Any]:
     """Scores of a world-frame ``cloud`` against ``ref``: cropped to the object box + ``coarse_margin_m``
     (room for the positioning system's bias: the whole cloud is shifted with the UAV positions it was
-    placed by), aligned to ``ref`` with ``ev_cfg.registration``, cropped again to the box +
-    ``crop_margin_m`` and scored (:func:`~n3dr.evaluate.report.evaluate_clouds`, which refines the
-    alignment of the tight crop)."""
-    from n3dr.evaluate.align import align_similarity, apply_similarity
+    placed by), moved onto ``ref`` by a rigid ICP (:func:`~n3dr.evaluate.align.rigid_prealign`: the
+    cloud is metric; a scaled alignment of the cluttered coarse crop shrinks it), cropped again to
+    the box + ``crop_margin_m`` and scored by :func:`~n3dr.evaluate.report.evaluate_clouds`, which
+    aligns the tight crop with ``ev_cfg.registration`` (the paper's similarity search)."""
+    from n3dr.evaluate.align import apply_similarity, rigid_prealign
     from n3dr.evaluate.report import evaluate_clouds
 
     nan = float("nan")
@@ -378,8 +380,7 @@ def _metrics_row(cloud: np.ndarray, ref: np.ndarray, ev_cfg, box: tuple[np.ndarr
     row: dict[str, Any] = {"points_coarse": int(len(coarse)), "align_shift_m": nan}
     tight = coarse
     if len(coarse) >= 20 and ev_cfg.registration != "none":
-        res = align_similarity(coarse, ref, seed=ev_cfg.seed, use_fgr=ev_cfg.registration == "fgr+icp")
-        aligned = apply_similarity(res.T, coarse)
+        aligned = apply_similarity(rigid_prealign(coarse, ref, seed=ev_cfg.seed), coarse)
         row["align_shift_m"] = float(np.linalg.norm(np.mean(aligned - coarse, axis=0)))
         tight = _crop(aligned, box, settings.crop_margin_m)
     elif ev_cfg.registration == "none":

@@ -39,3 +39,23 @@ def test_identity_wins_for_an_already_aligned_cloud(solid) -> None:
     assert res.scale == pytest.approx(1.0, abs=0.005)
     assert np.linalg.norm(res.t) < 0.003
     assert res.candidates["identity"] >= max(res.candidates.values()) - 1e-3
+
+
+def test_rigid_prealign_undoes_a_positioning_shift_despite_clutter(solid) -> None:
+    """A metric world-frame cloud shifted 6 cm (a Loco bias), partial, with clutter within 15 cm
+    of the object (a coarse crop): the rigid pre-alignment puts the object back, scale stays 1."""
+    ref, _ = sample_mesh_uniform(*solid, 20_000, seed=1)
+    part, _ = sample_mesh_uniform(*solid, 8_000, seed=2)
+    part = part[part[:, 1] < 0.12]  # one side only, as a partial reconstruction sees it
+    rng = np.random.default_rng(3)
+    lo, hi = ref.min(0) - 0.15, ref.max(0) + 0.15
+    clutter = rng.uniform(lo, hi, (len(part) // 4, 3))
+    clutter = clutter[np.any((clutter < ref.min(0) - 0.03) | (clutter > ref.max(0) + 0.03), axis=1)]  # off the object
+    shift = np.array([0.045, -0.03, 0.025])  # 6 cm
+    cloud = np.concatenate([part + shift, clutter + shift])
+    from n3dr.evaluate.align import rigid_prealign
+
+    T = rigid_prealign(cloud, ref, seed=0)
+    assert np.linalg.det(T[:3, :3]) == pytest.approx(1.0, abs=1e-6)  # rigid: no scale
+    err = np.linalg.norm(apply_similarity(T, part + shift) - part, axis=1)
+    assert float(np.mean(err)) < 0.003  # within the 1 % voxel of the downsampled clouds
