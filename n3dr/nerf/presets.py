@@ -53,6 +53,7 @@ class NerfParams:
     occ_outer_res: int = 64
     occ_outer_candidates: int = 64
     occ_outer_max_samples: int = 16
+    occ_outer_pdf: bool = False  # place the outer samples by the outer grid's density (transmittance-weighted) instead of spreading them
     occ_outer_near_frac: float = 0.5  # outer samples start at this fraction of the camera's distance to the centre
     # scene
     camera_distance: float = 2.0
@@ -61,11 +62,18 @@ class NerfParams:
     background: Literal["mlp", "last_sample", "white", "black"] = "mlp"
     # optimisation
     rays_per_batch: int = 4096
+    # instant-NGP's dynamic batch: when set, the rays of each step are resized so that a step
+    # evaluates about this many field samples (rays_per_batch is the first step's)
+    target_samples_per_batch: int | None = None
+    max_rays_per_batch: int = 1 << 16
     max_iters: int = 30000
     max_minutes: float = 60.0
     lr: float = 1e-2
     lr_final: float = 1e-4
     lr_decay_progress: float = 6.67
+    lr_hold_progress: float = 0.0  # the field lr stays at lr until this progress, then decays to lr_final
+    adam_beta1: float = 0.9
+    adam_beta2: float = 0.999
     camera_lr: float = 1e-3
     camera_lr_final: float = 1e-4
     camera_lr_decay_progress: float = 0.167
@@ -125,6 +133,12 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     appearance_dim=0,  # no per-image embedding: the mean embedding matched no held-out view
     log2_table_size=19,  # fewer hash collisions on the fine levels
     occ_update_occupied=True, occ_update_fraction=0.1,  # the grid follows the field: fog leaves it fast
+    # second pass (docs/nerf.md, "What each step learns"): a step traced 1536 rays but only ~6 k
+    # samples once the grid had carved, so fixed costs (fused Adam over the 12.6 M table entries,
+    # zeroing its gradient) dominated; and the field lr fell to 1e-3 by mid-run, while the fine
+    # levels were still being unlocked
+    target_samples_per_batch=16384,  # instant-NGP's dynamic batch: ~7-12 k rays per step once carved
+    lr_final=3e-3,  # was 1e-4 over the run
 )
 
 TEST = NerfParams(
