@@ -24,7 +24,7 @@ import json
 import math
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -454,6 +454,8 @@ class VirtualLab:
             if cam.server is not None:
                 cam.server.close()
             cam.pool.shutdown(wait=False, cancel_futures=True)
+        for i, cam in enumerate(self._cameras):  # what each AI-deck sent, skipped (busy) and held back (overrun)
+            self.event("camera_stats", uav=i, **asdict(cam.stats))
         for w in (self._truth_writer, getattr(self, "_events_writer", None)):
             if w is not None:
                 w.close()
