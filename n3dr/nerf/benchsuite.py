@@ -304,11 +304,16 @@ def plot_png(results: dict, path: Path) -> Path:
     cols = min(4, n)
     rows = math.ceil(n / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.9 * rows), squeeze=False)
-    colours = {"new": "tab:blue", "baseline": "tab:grey"}
+    colours = {"new": "tab:blue", "baseline": "tab:grey"}  # other variants: one colour each, same in every panel
+    others = iter(["tab:orange", "tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive", "tab:cyan"])
+    for variants in results.values():
+        for name in variants:
+            if name not in colours:
+                colours[name] = next(others, "black")
     for ax, (scene, variants) in zip(axes.flat, results.items(), strict=False):
         for name, r in variants.items():
             t = [pt["minutes"] for pt in r["curve"]]
-            c = colours.get(name)
+            c = colours[name]
             if all("psnr_object" in pt for pt in r["curve"]):
                 ax.plot(t, [pt["psnr_object"] for pt in r["curve"]], "o-", color=c, label=f"{name} object")
             ax.plot(t, [pt["psnr"] for pt in r["curve"]], "s--", color=c, label=f"{name} full", alpha=0.7)
@@ -318,7 +323,9 @@ def plot_png(results: dict, path: Path) -> Path:
         ax.grid(alpha=0.3)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
-    axes.flat[0].legend(fontsize=7)
+    for ax, variants in zip(axes.flat, results.values(), strict=False):
+        if variants:
+            ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
