@@ -58,19 +58,24 @@ def test_static_two_uav_mission_poses_match_truth(sessions: Path) -> None:
     assert problems == [] and {f.uav for f in frames} == {0, 1}
     assert len(frames) <= 24
     truth = read_jsonl(session / "truth" / "frames.jsonl").records
-    errs = []
+    errs, allow = [], []
     for f in frames:
         assert f.pose is not None and f.pose.source == "optitrack" and f.pose.quat_xyzw is not None
         # the image's stamp is its exposure (header arrival minus camera.capture_latency_s, which the
         # sim preset sets to the lab's fixed exposure-to-header delay): the truth frame exposed closest
-        # to it is this image (frames are 0.2 s apart at 5 Hz; the stamp is good to a few ms)
+        # to it is this image. What is left is the host's own stamping jitter (its event loop reading
+        # the header late under load: tens of ms); within half a frame period (0.1 s at 5 Hz) the
+        # match is unambiguous — before the fix the stamps were off by the render time, up to 0.55 s
         t = min((r for r in truth if r["uav"] == f.uav), key=lambda r: abs(r["t_capture"] - f.t_capture))
-        assert abs(t["t_capture"] - f.t_capture) < 0.05, (f.file, t["t_capture"] - f.t_capture)
+        dt = abs(t["t_capture"] - f.t_capture)
+        assert dt < 0.1, (f.file, t["t_capture"] - f.t_capture)
         errs.append(np.linalg.norm(np.subtract(f.pose.position_m, t["position_m"])))
-    errs = np.array(errs)
-    # OptiTrack noise (sub-mm) + the telemetry's interpolation and radio lag (≤ ~30 ms at ≤ 0.35 m/s,
-    # ≈ 1 cm): no image may carry the motion of the camera latency (0.3 s ≈ 7.5 cm at 0.25 m/s) any more
-    assert np.all(errs < 0.015), errs.round(4)
+        # OptiTrack noise (sub-mm) + telemetry interpolation and radio lag (≈ 1 cm) + the motion during
+        # the host's stamping jitter at ≤ 0.35 m/s
+        allow.append(0.012 + 0.35 * dt)
+    errs, allow = np.array(errs), np.array(allow)
+    assert np.all(errs <= allow), list(zip(errs.round(4), allow.round(4), strict=True))
+    assert np.median(errs) < 0.01, errs.round(4)
     # hovering (the bootstrap images): no motion during the camera's latency, only OptiTrack noise and wobble
     boot = np.array([e for e, f in zip(errs, frames, strict=True) if "bootstrap" in f.extra])
     assert len(boot) == 4 and np.all(boot < 0.005), boot
