@@ -21,6 +21,9 @@ class FaultsConfig(Section):
     camera_disconnect_at_s: float | None = Field(None, ge=0.0, description="Time at which the AI-deck drops its TCP client.")
     cpx_corrupt_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of image frames sent with corrupted bytes.")
     cpx_truncate_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of image frames cut short.")
+    motor_fail_at_s: float | None = Field(
+        None, ge=0.0, description="Time at which a motor fails (None: never): no more lift, the drone tips over and falls; the firmware's supervisor then reports it tumbled and crashed (supervisor.info), as after a real crash."
+    )
     battery_sag_v: float = Field(0.0, ge=0.0, le=1.0, description="Extra battery voltage sag under load, volts.")
     uwb_outlier_rate_hz: float = Field(0.0, ge=0.0, description="Extra UWB outliers per second (on top of the nominal rate).")
     uwb_dropout_at_s: float | None = Field(None, ge=0.0, description="Time at which UWB positioning drops out.")

@@ -9,6 +9,11 @@
   optional gusts. Roll/pitch follow the commanded acceleration (small angles).
 * Motors off in the air → free fall. Touching the floor faster than ``crash_speed_mps``,
   or touching the object, pedestal or walls, is a crash (tumbled, motors cut).
+* A failed motor (:meth:`Vehicle.fail_motor`, the lab's ``motor_fail_at_s`` fault): no more lift,
+  the drone tips over (``tip_rate_rps``) and falls. The firmware supervisor's tumble detector
+  runs on the accelerometer's body-z reading (specific force, in g): tilted (< 0.5 g) for 1 s or
+  upside down (< -0.2 g) for 0.1 s is *tumbled*; free fall (< 0.1 g on every axis) restarts the
+  timers. Tumbled while the motors run is a *crash*: motors cut (the supervisor's crashed state).
 * Battery: open-circuit voltage from the state of charge, sag under load; about 7 minutes of
   hover from full with an AI-deck before the loaded voltage reaches 3.2 V (``pm.lowVoltage``).
   ``pm.state`` follows the firmware: lowPower (3) once below ``pm.lowVoltage`` for 5 s,
@@ -141,6 +146,14 @@ class VehicleParams:
     yaw_rate_max_rps: float = math.radians(400)
     rest_height_m: float = 0.0
     """Height of the body origin above the floor when the drone stands on it (its legs and battery)."""
+    tip_rate_rps: float = 8.0
+    """Roll rate of a drone that lost a motor (it tips over towards the dead motor's side)."""
+    tumble_tilt_acc_z_g: float = 0.5
+    tumble_tilt_s: float = 1.0
+    tumble_upside_down_acc_z_g: float = -0.2
+    tumble_upside_down_s: float = 0.1
+    free_fall_g: float = 0.1
+    """The firmware supervisor's tumble detector (supervisor.c): thresholds on the accelerometer, in g."""
 
 
 @dataclass
@@ -172,6 +185,9 @@ class Vehicle:
     crashed: bool = False
     tumbled: bool = False
     crash_reason: str = ""
+    motor_failed: bool = False
+    tilt_for_s: float = 0.0
+    upside_down_for_s: float = 0.0
     segment: Segment | None = None
     ref: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     wobble_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
@@ -203,6 +219,10 @@ class Vehicle:
             self.flying = True
         return True
 
+    def fail_motor(self) -> None:
+        """A motor (or propeller) fails: from now on no lift; the drone tips over and falls."""
+        self.motor_failed = True
+
     def stop_motors(self) -> None:
         self.motors_on = False
         self.segment = None
@@ -226,10 +246,38 @@ class Vehicle:
         self.stop_motors()
         self.flying = False
 
+    def acc_body_z_g(self) -> float:
+        """What the accelerometer's z axis reads (specific force along the body z axis), in g."""
+        f = self.acc_mps2 + np.array([0.0, 0.0, G_MPS2])
+        cr, sr, cp, sp = math.cos(self.roll_rad), math.sin(self.roll_rad), math.cos(self.pitch_rad), math.sin(self.pitch_rad)
+        cy, sy = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
+        zb = (cy * sp * cr + sy * sr, sy * sp * cr - cy * sr, cp * cr)  # third column of Rz(yaw) Ry(pitch) Rx(roll)
+        return float(f[0] * zb[0] + f[1] * zb[1] + f[2] * zb[2]) / G_MPS2
+
+    def _supervise_tumble(self, dt_s: float) -> None:
+        """The firmware supervisor's tumble detector; tumbled with the motors running → crashed, motors cut."""
+        p = self.p
+        if float(np.linalg.norm(self.acc_mps2 + np.array([0.0, 0.0, G_MPS2]))) < p.free_fall_g * G_MPS2:
+            self.tilt_for_s = self.upside_down_for_s = 0.0  # falling is fine (the timers restart)
+            return
+        acc_z = self.acc_body_z_g()
+        self.tilt_for_s = self.tilt_for_s + dt_s if acc_z < p.tumble_tilt_acc_z_g else 0.0
+        self.upside_down_for_s = self.upside_down_for_s + dt_s if acc_z < p.tumble_upside_down_acc_z_g else 0.0
+        if self.tilt_for_s > p.tumble_tilt_s or self.upside_down_for_s > p.tumble_upside_down_s:
+            self.tumbled = True
+            if self.motors_on:
+                self._crash(f"tumbled (accelerometer z {acc_z:+.2f} g)")
+
     def step(self, t_s: float, dt_s: float) -> None:
         """Advance the truth state by ``dt_s`` (simulation seconds)."""
         p = self.p
-        if self.motors_on:
+        if self.motors_on and self.motor_failed:
+            # no lift: it falls while tipping over; on the floor it lies on its side, the motors still running
+            grounded = self.pos_m[2] <= p.rest_height_m
+            acc = np.zeros(3) if grounded else np.array([0.0, 0.0, -G_MPS2])
+            self.roll_rad = min(math.pi / 2, self.roll_rad + p.tip_rate_rps * dt_s)
+            self.yaw_rate_rps = 0.0
+        elif self.motors_on:
             ref_p, ref_v, ref_a = self._ref_state(t_s)
             if self.segment is not None and self.segment.finished(t_s):
                 seg = self.segment
@@ -269,8 +317,9 @@ class Vehicle:
         c, s = math.cos(self.yaw_rad), math.sin(self.yaw_rad)
         ax_b = c * acc[0] + s * acc[1]
         ay_b = -s * acc[0] + c * acc[1]
-        self.pitch_rad = math.atan2(ax_b, G_MPS2) if self.motors_on else self.pitch_rad
-        self.roll_rad = -math.atan2(ay_b, G_MPS2) if self.motors_on else self.roll_rad
+        flown = self.motors_on and not self.motor_failed
+        self.pitch_rad = math.atan2(ax_b, G_MPS2) if flown else self.pitch_rad
+        self.roll_rad = -math.atan2(ay_b, G_MPS2) if flown else self.roll_rad
         # contacts
         hit = "" if self.crashed else self._collides()  # a crashed drone tumbles down to the floor
         if hit and (self.motors_on or np.linalg.norm(self.vel_mps) > 0.05):
@@ -288,6 +337,9 @@ class Vehicle:
             self.vel_mps = np.zeros(3)
             if not self.motors_on:
                 self.roll_rad = self.pitch_rad = 0.0 if not self.tumbled else math.pi / 2
+            if self.motors_on:
+                self.acc_mps2 = np.zeros(3)  # standing (or lying) on the floor
+        self._supervise_tumble(dt_s)
 
     def quat_xyzw(self) -> np.ndarray:
         from n3dr.geometry import R_to_quat_xyzw, rpy_to_R

@@ -46,6 +46,9 @@ class FaultSchedule:
     def truncate_frame(self, uav: int, rng: np.random.Generator) -> bool:
         return self.applies_to(uav) and self.cfg.cpx_truncate_pct > 0 and rng.random() * 100.0 < self.cfg.cpx_truncate_pct
 
+    def motor_failed(self, uav: int, t_s: float) -> bool:
+        return self.applies_to(uav) and _in_window(t_s, self.cfg.motor_fail_at_s, None)
+
     def battery_sag_v(self, uav: int) -> float:
         return self.cfg.battery_sag_v if self.applies_to(uav) else 0.0
 

@@ -484,6 +484,10 @@ class VirtualLab:
                     fw.uwb_ok = not self.faults.uwb_down(i, t)
                     fw.est.extra_outlier_rate_hz = self.faults.uwb_outlier_rate_hz(i)
                     fw.bat.extra_sag_v = self.faults.battery_sag_v(i)
+                    if not fw.veh.motor_failed and self.faults.motor_failed(i, t):
+                        fw.veh.fail_motor()
+                        self.event("motor_failure", uav=i, t_sim_s=round(t, 3), position_m=[round(float(x), 3) for x in fw.veh.pos_m],
+                                   flying=fw.veh.flying)
                     try:
                         pkts = fw.tick(t, dt)
                     except Exception as e:  # noqa: BLE001 - a firmware bug must not stop the other UAVs

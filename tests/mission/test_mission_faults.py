@@ -72,6 +72,56 @@ def test_link_loss_of_one_uav_the_other_finishes(sessions: Path) -> None:
 
 
 @pytest.mark.slow
+def test_crashed_uav_is_marked_and_the_other_finishes(sessions: Path) -> None:
+    # a motor of UAV 1 fails mid-mission: it falls, the lab's firmware supervisor reports it crashed and
+    # tumbled (supervisor.info over the real cflib log stream), the daemon marks it, UAV 0 goes on
+    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "120",
+                               "--faults", "motor_fail_at_s=16,uavs=1")
+    assert session is not None, out
+    events = _journal(session)
+    assert _final_state(events, 1) == "crashed"
+    fault = next(e for e in events if e["event"] == "fault" and e.get("uav") == 1 and e["kind"] == "crashed")
+    assert "crashed or tumbled" in fault["reason"]
+    lab = read_jsonl(session / "truth" / "events.jsonl").records  # what really happened, in the lab
+    fail = next(e for e in lab if e["event"] == "motor_failure")
+    crash = next(e for e in lab if e["event"] == "crash")
+    assert fail["uav"] == crash["uav"] == 1 and fail["flying"] and "floor" in crash["reason"]
+    assert 0 <= fault["t"] - crash["t"] < 1.0  # marked within a second of the impact (telemetry at 50 Hz)
+    assert _final_state(events, 0) == "landed"  # the other went on and landed
+    summary = [e for e in events if e["event"] == "summary"][-1]
+    # the mission completed with the UAV left: exit 0 as for a lost link; the crash is in the journal,
+    # the summary and the printed per-UAV lines
+    assert rc == 0 and summary["outcome"] in ("budget", "covered"), out
+    u1 = summary["uavs"][1]
+    assert u1["state"] == "crashed" and f"{u1['name']}: crashed" in out
+    frames, problems = Session.open(session).read_frames()
+    assert problems == []
+    t_crash = fault["t"]
+    assert not any(f.uav == 1 and f.t_capture > t_crash for f in frames)  # nothing stored from the wreck
+    assert any(f.uav == 0 and f.t_capture > t_crash for f in frames)  # UAV 0 kept scanning
+    later = [e for e in events if e["event"] == "coverage_decision" and e["t"] > t_crash and e["plans"]]
+    assert all({p["uav"] for p in e["plans"]} == {0} for e in later)
+    from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED
+
+    tel = [r for r in read_jsonl(session / "telemetry.jsonl").records if r["uav"] == 1]
+    assert tel[-1]["position_m"][2] < 0.1 and tel[-1]["supervisor"] & SUPERVISOR_IS_CRASHED  # on the floor, crashed
+
+
+@pytest.mark.slow
+def test_the_only_uav_crashing_ends_the_mission_early_with_exit_1(sessions: Path) -> None:
+    rc, out, session = run_fly(sessions, "--uavs", "1", "--max-images", "40", "--time-limit", "120",
+                               "--faults", "motor_fail_at_s=16")
+    assert rc == 1 and session is not None, out  # ended early: the session is complete up to the crash
+    events = _journal(session)
+    assert _final_state(events, 0) == "crashed"
+    summary = [e for e in events if e["event"] == "summary"][-1]
+    assert summary["outcome"] == "no_uav_left" and "crashed" in summary["reason"]
+    assert "mission ended early" in out and "crashed" in out.split("mission ended early", 1)[1].splitlines()[0]
+    frames, problems = Session.open(session).read_frames()
+    assert problems == [] and len(frames) >= 2  # what it took before the crash is kept
+
+
+@pytest.mark.slow
 def test_battery_sag_lands_that_uav(sessions: Path) -> None:
     rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "30", "--time-limit", "120",
                                "--faults", "battery_sag_v=0.7,uavs=1")

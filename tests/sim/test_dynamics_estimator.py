@@ -74,6 +74,41 @@ def test_crash_into_object_and_free_fall():
     assert veh2.crashed and "floor" in veh2.crash_reason
 
 
+def _hover(z_m: float, rest_m: float = 0.03) -> tuple[Vehicle, float]:
+    veh = Vehicle(VehicleParams(hover_drift_std_m=0.0, rest_height_m=rest_m), np.random.default_rng(0), np.array([0.0, 0.0, rest_m]))
+    veh.plan(0.0, np.array([0.0, 0.0, z_m]), None, 1.0, "takeoff")
+    return veh, _fly(veh, 0.0, 1.5)
+
+
+def test_motor_failure_in_flight_falls_and_crashes():
+    veh, t = _hover(0.5)
+    assert veh.acc_body_z_g() == pytest.approx(1.0, abs=0.05)  # hovering: the accelerometer reads 1 g
+    for _ in range(100):  # a whole second of normal flight never trips the tumble detector
+        t += 0.01
+        veh.step(t, 0.01)
+    assert not veh.tumbled
+    veh.fail_motor()
+    t = _fly(veh, t, 0.1)
+    assert veh.acc_body_z_g() == pytest.approx(0.0, abs=1e-6) and veh.tilt_for_s == 0.0  # free fall: no tumble yet
+    assert veh.pos_m[2] < 0.5 and veh.roll_rad > 0.5  # falling and tipping over
+    assert veh.plan(t, np.array([0.0, 0.0, 0.5]), None, 1.0, "goto")  # the commander still accepts setpoints ...
+    _fly(veh, t, 0.6)
+    # ... but there is no lift: 0.47 m of free fall reaches the floor at 3.0 m/s > 1 m/s
+    assert veh.crashed and veh.tumbled and "floor" in veh.crash_reason
+    assert not veh.motors_on and veh.pos_m[2] == pytest.approx(0.03)
+
+
+def test_motor_failure_just_above_the_floor_is_caught_by_the_tumble_detector():
+    veh, t = _hover(0.05)  # 2 cm above its legs: lands too softly for an impact crash
+    veh.fail_motor()
+    t = _fly(veh, t, 0.5)
+    assert not veh.crashed and veh.motors_on  # lying on its side, motors running: tilted for less than 1 s
+    assert veh.acc_body_z_g() == pytest.approx(0.0, abs=0.05)
+    t = _fly(veh, t, 1.0)
+    # tilted (accelerometer z < 0.5 g) for more than 1 s with the motors running: tumbled, crashed, motors cut
+    assert veh.tumbled and veh.crashed and veh.crash_reason.startswith("tumbled") and not veh.motors_on
+
+
 def test_battery_seven_minutes_and_pm_state():
     bat = Battery(BatteryParams())
     t, dt, t_low = 0.0, 0.1, None
