@@ -19,6 +19,10 @@ class FaultsConfig(Section):
     camera_stall_at_s: float | None = Field(None, ge=0.0, description="Time at which the camera stops sending frames (None: never).")
     camera_stall_duration_s: float | None = Field(None, gt=0.0, description="Length of the camera stall; None means for good.")
     camera_disconnect_at_s: float | None = Field(None, ge=0.0, description="Time at which the AI-deck drops its TCP client.")
+    lens_covered_at_s: float | None = Field(
+        None, ge=0.0, description="Time from which the camera's lens is covered (0: from the start; None: never): the frames still stream, showing only the light leaking round the cover plus sensor noise."
+    )
+    lens_covered_duration_s: float | None = Field(None, gt=0.0, description="How long the lens stays covered; None means for good.")
     cpx_corrupt_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of image frames sent with corrupted bytes.")
     cpx_truncate_pct: float = Field(0.0, ge=0.0, le=100.0, description="Percentage of image frames cut short.")
     motor_fail_at_s: float | None = Field(

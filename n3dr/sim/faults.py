@@ -40,6 +40,9 @@ class FaultSchedule:
         at = self.cfg.camera_disconnect_at_s
         return self.applies_to(uav) and at is not None and t_s >= at
 
+    def lens_covered(self, uav: int, t_s: float) -> bool:
+        return self.applies_to(uav) and _in_window(t_s, self.cfg.lens_covered_at_s, self.cfg.lens_covered_duration_s)
+
     def corrupt_frame(self, uav: int, rng: np.random.Generator) -> bool:
         return self.applies_to(uav) and self.cfg.cpx_corrupt_pct > 0 and rng.random() * 100.0 < self.cfg.cpx_corrupt_pct
 

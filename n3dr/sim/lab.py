@@ -40,6 +40,8 @@ from n3dr.sim.scenes import ROOM_HALF_M, SimError, load_scene
 
 # how late past its exposure + latency a rendered frame may still leave (event-loop wake-up jitter)
 CAMERA_LATENCY_SLACK_S = 0.03
+COVERED_LENS_LEVEL = 6.0
+"""Grey level (0-255) a covered lens still lets through (``lens_covered`` fault)."""
 
 
 def default_start_positions(n_uavs: int) -> list[tuple[float, float, float]]:
@@ -135,7 +137,7 @@ class _Camera:
         if getattr(self._local, "renderer", None) is None:
             self._local.renderer = Renderer(self.lab.scene, self.lab.intrinsics, nthreads=1, antialias=self.lab.sim.camera_antialias)
 
-    def _render(self, T_world_cam: np.ndarray, vel: np.ndarray, yaw_rate: float) -> np.ndarray:
+    def _render(self, T_world_cam: np.ndarray, vel: np.ndarray, yaw_rate: float, covered: bool = False) -> np.ndarray:
         from n3dr.sim.camera import Renderer, apply_sensor, image_motion_px
 
         r = getattr(self._local, "renderer", None)
@@ -143,6 +145,9 @@ class _Camera:
             r = Renderer(self.lab.scene, self.lab.intrinsics, nthreads=1, antialias=self.lab.sim.camera_antialias)
             self._local.renderer = r
         res = r.render(T_world_cam)
+        if covered:  # a covered lens: only the dim light leaking round the cover reaches the sensor
+            return apply_sensor(np.full_like(res.rgb, COVERED_LENS_LEVEL), mode=self.lab.camera.mode, rng=self.rng,
+                                noise_std=self.lab.sim.sensor_noise_std, exposure_gain=self.lab.sim.camera_exposure_gain)
         blur = None
         if self.lab.sim.motion_blur:
             finite = res.depth_m[np.isfinite(res.depth_m)]
@@ -203,7 +208,8 @@ class _Camera:
         T_world_cam = lab.true_T_world_cam(i)
         pos = fw.veh.pos_m.copy()
         vel, yaw_rate = fw.veh.vel_mps.copy(), fw.veh.yaw_rate_rps
-        fut = asyncio.get_running_loop().run_in_executor(self.pool, self._render, T_world_cam, vel, yaw_rate)
+        fut = asyncio.get_running_loop().run_in_executor(self.pool, self._render, T_world_cam, vel, yaw_rate,
+                                                         lab.faults.lens_covered(i, t))
         self._rendering = fut
         return fut, t, time.time(), pos, T_world_cam
 

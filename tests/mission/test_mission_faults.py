@@ -23,6 +23,15 @@ def _journal(session: Path) -> list[dict]:
     return Session.open(session).read_journal().records
 
 
+LANDED_CAMERA_MIN_STD = 20.0
+"""Pixel std of a landed drone's first image is 32.6-32.9 in the printed scene (journal ``preflight_ok``);
+``mission.flight.camera_min_std`` (6) rejects a blind one."""
+
+
+def _transitions(events: list[dict], uav: int) -> list[str]:
+    return [e["to"] for e in events if e["event"] == "state" and e["uav"] == uav]
+
+
 def _final_state(events: list[dict], uav: int) -> str:
     return [e["to"] for e in events if e["event"] == "state" and e["uav"] == uav][-1]
 
@@ -119,6 +128,30 @@ def test_the_only_uav_crashing_ends_the_mission_early_with_exit_1(sessions: Path
     assert "mission ended early" in out and "crashed" in out.split("mission ended early", 1)[1].splitlines()[0]
     frames, problems = Session.open(session).read_frames()
     assert problems == [] and len(frames) >= 2  # what it took before the crash is kept
+
+
+@pytest.mark.slow
+def test_a_covered_camera_is_not_flown_and_the_other_flies(sessions: Path) -> None:
+    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "16", "--time-limit", "90",
+                               "--faults", "lens_covered_at_s=0,uavs=1")
+    assert session is not None, out
+    events = _journal(session)
+    grounded = [e for e in events if e["event"] == "state" and e["uav"] == 1 and e["to"] == "grounded"]
+    assert len(grounded) == 1 and _transitions(events, 1)[-1] == "grounded"
+    reason = grounded[0]["reason"]
+    assert reason.startswith("camera sees a nearly uniform image") and "\n" not in reason
+    std_blind = float(reason.split("pixel std ")[1].split(" ")[0])
+    assert std_blind < 3.0  # only the sensor noise (2 grey levels) over the light leaking round the cover
+    assert "takeoff" not in _transitions(events, 1)  # not flown
+    assert any(e["event"] == "fault" and e.get("uav") == 1 and e["kind"] == "grounded" for e in events)
+    # the other one: standing on its legs facing the object, its camera sees the room (before the drones
+    # got their resting height the landed camera sat in the floor plane: pixel std 2)
+    ok = [e for e in events if e["event"] == "preflight_ok"]
+    assert [e["uav"] for e in ok] == [0] and ok[0]["camera_std"] > LANDED_CAMERA_MIN_STD, ok
+    assert _final_state(events, 0) == "landed"
+    frames, problems = Session.open(session).read_frames()
+    assert problems == [] and {f.uav for f in frames} == {0} and len(frames) == 16
+    assert rc == 0 and f"{[e for e in events if e['event'] == 'summary'][-1]['uavs'][1]['name']}: grounded" in out, out
 
 
 @pytest.mark.slow

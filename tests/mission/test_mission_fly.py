@@ -48,6 +48,10 @@ def test_static_two_uav_mission_poses_match_truth(sessions: Path) -> None:
                                            "land", "landed"]
     summary = [e for e in events if e["event"] == "summary"][-1]
     assert summary["outcome"] in ("orbit_flown", "budget")
+    # each landed drone's camera (on its legs, facing the object) sees the room: pixel std 32.6-32.9 measured
+    # (2.0 while the simulated body sat in the floor plane; the pre-flight check rejects ≤ 6)
+    ok = {e["uav"]: e["camera_std"] for e in events if e["event"] == "preflight_ok"}
+    assert set(ok) == {0, 1} and all(v > 20.0 for v in ok.values()), ok
     # OptiTrack through motioncapture's real optitrack backend, from the lab's NatNet peer on loopback,
     # forwarded to each drone with send_extpose at ≥ 50 Hz (checked before take-off; here over the flight)
     assert any(e["event"] == "mocap_connected" for e in events)
