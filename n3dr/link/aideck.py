@@ -12,16 +12,26 @@ bound, and spins on a closed socket. This module keeps cflib's packet codec and 
 daemon needs: timeouts on connect and read, reconnect with back-off, bounded frame queues,
 memory-bounded reassembly that rejects corrupt or truncated frames with a counted reason,
 and a stall signal.
+
+Stamps: the CPX header carries no time, so a frame is stamped when its header arrives. By default
+(``reader="thread"``) each stream reads its socket on a dedicated thread, stamps each packet at the
+``recv`` that completed it, reassembles and decodes there, and hands finished frames to the event
+loop with ``call_soon_threadsafe`` — a busy loop (SfM hand-off, planning, the dashboard) no longer
+delays the stamp. ``reader="loop"`` reads on the event loop itself (asyncio streams), stamping when
+the loop gets round to the header.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 import struct
+import threading
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from cflib.cpx import CPXFunction, CPXPacket
@@ -185,19 +195,65 @@ class FrameAssembler:
         return CameraFrame(img, w, h, depth, fmt, data, self._t_header, now, self._t_wall)
 
 
-async def read_cpx_packet(reader: asyncio.StreamReader, timeout_s: float) -> CPXPacket:
-    """Read one length-prefixed CPX packet; raises ``asyncio.TimeoutError``/``IncompleteReadError``/:class:`AiDeckError`."""
-    raw_len = await asyncio.wait_for(reader.readexactly(2), timeout_s)
-    (length,) = struct.unpack("<H", raw_len)
+def _check_length(length: int) -> None:
     if length < 2 or length > 1022 + 2:
         raise AiDeckError(f"CPX packet length {length} out of range (2..1024)")
-    body = await asyncio.wait_for(reader.readexactly(length), timeout_s)
+
+
+def parse_cpx_body(body: bytes) -> CPXPacket:
+    """Routing + function + payload (a packet without its length prefix) → cflib's :class:`CPXPacket`."""
     pk = CPXPacket()
     try:
         pk.wireData = bytearray(body)
     except (ValueError, RuntimeError) as e:  # unknown target/function or version
         raise AiDeckError(f"malformed CPX routing header: {e}") from None
     return pk
+
+
+async def read_cpx_packet(reader: asyncio.StreamReader, timeout_s: float) -> CPXPacket:
+    """Read one length-prefixed CPX packet; raises ``asyncio.TimeoutError``/``IncompleteReadError``/:class:`AiDeckError`."""
+    raw_len = await asyncio.wait_for(reader.readexactly(2), timeout_s)
+    (length,) = struct.unpack("<H", raw_len)
+    _check_length(length)
+    body = await asyncio.wait_for(reader.readexactly(length), timeout_s)
+    return parse_cpx_body(body)
+
+
+class _Closed(Exception):
+    """The peer closed the connection."""
+
+
+class CpxSocketReader:
+    """Blocking, buffered CPX packet reader over a socket (the reader thread's side).
+
+    :meth:`packet` returns ``(packet, t_recv_mono)``: the monotonic time right after the ``recv``
+    that delivered the packet's last byte — the packet's arrival on this host.
+    """
+
+    def __init__(self, sock: socket.socket, bufsize: int = 65536) -> None:
+        self.sock = sock
+        self.bufsize = bufsize
+        self._buf = bytearray()
+        self._t_last = 0.0
+        self.bytes_received = 0
+
+    def _fill(self, n: int) -> None:
+        while len(self._buf) < n:
+            chunk = self.sock.recv(self.bufsize)  # socket.timeout (TimeoutError) when stalled
+            self._t_last = time.monotonic()
+            if not chunk:
+                raise _Closed("connection closed by the AI-deck")
+            self.bytes_received += len(chunk)
+            self._buf += chunk
+
+    def packet(self) -> tuple[CPXPacket, float]:
+        self._fill(2)
+        (length,) = struct.unpack_from("<H", self._buf)
+        _check_length(length)
+        self._fill(2 + length)
+        body = bytes(self._buf[2:2 + length])
+        del self._buf[:2 + length]
+        return parse_cpx_body(body), self._t_last
 
 
 class ImageStream:
@@ -215,9 +271,16 @@ class ImageStream:
         connect_timeout_s: float = 3.0,
         read_timeout_s: float = 5.0,
         reconnect_backoff_s: tuple[float, float] = (0.2, 5.0),
+        reader: Literal["thread", "loop"] = "thread",
+        queue_size: int = 64,
     ) -> None:
+        if reader not in ("thread", "loop"):
+            raise ValueError(f"reader must be 'thread' or 'loop', not {reader!r}")
         self.host = host
         self.port = port
+        self.reader = reader
+        self.queue_size = queue_size
+        """Frames waiting in :meth:`frames`' hand-off queue; more arriving are counted as dropped (queue full)."""
         self.stats = StreamStats()
         self._asm = FrameAssembler(bayer=bayer, stats=self.stats)
         self.connect_timeout_s = connect_timeout_s
@@ -227,7 +290,136 @@ class ImageStream:
         self.last_frame_mono: float | None = None
 
     async def frames(self) -> AsyncIterator[CameraFrame]:
-        """Yield frames for ever, reconnecting on failure (cancel the consumer to stop)."""
+        """Yield frames for ever, reconnecting on failure (cancel the consumer to stop).
+
+        Frames wait in a queue of ``queue_size``; a frame arriving at a full one is counted in
+        ``stats.dropped_queue_full``. For your own bounded queue and drop accounting use :meth:`pump`.
+        """
+        if self.reader == "loop":
+            async with contextlib.aclosing(self._read_on_loop()) as it:
+                async for frame in it:
+                    yield frame
+            return
+        q: asyncio.Queue[CameraFrame] = asyncio.Queue(maxsize=self.queue_size)
+
+        def offer(frame: CameraFrame) -> None:
+            try:
+                q.put_nowait(frame)
+            except asyncio.QueueFull:
+                self.stats.dropped_queue_full += 1
+
+        task = asyncio.ensure_future(self.pump(offer))
+        try:
+            while True:
+                get = asyncio.ensure_future(q.get())
+                done, _ = await asyncio.wait({get, task}, return_when=asyncio.FIRST_COMPLETED)
+                if get not in done:  # the reader failed (a bug): surface it
+                    get.cancel()
+                    task.result()
+                    return
+                yield get.result()
+        finally:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await task
+
+    async def pump(self, on_frame: Callable[[CameraFrame], None]) -> None:
+        """Call ``on_frame(frame)`` on the running loop for each frame, for ever (cancel to stop).
+
+        With ``reader="thread"`` a dedicated thread reads, stamps and decodes; ``on_frame`` runs on
+        the loop (``call_soon_threadsafe``), so it may touch asyncio objects (a bounded queue) and
+        must not block.
+        """
+        if self.reader == "loop":
+            async with contextlib.aclosing(self._read_on_loop()) as it:
+                async for frame in it:
+                    on_frame(frame)
+            return
+        loop = asyncio.get_running_loop()
+        stop = threading.Event()
+        box: dict[str, socket.socket] = {}
+
+        def deliver(frame: CameraFrame) -> None:  # on the loop
+            if stop.is_set():
+                return
+            self.last_frame_mono = frame.t_complete_mono
+            on_frame(frame)
+
+        def set_connected(up: bool) -> None:  # on the loop
+            (self.connected.set if up else self.connected.clear)()
+
+        th = threading.Thread(target=self._read_thread, args=(loop, deliver, set_connected, stop, box),
+                              name=f"cpx-{self.host}:{self.port}", daemon=True)
+        th.start()
+        try:
+            await loop.create_future()  # until cancelled
+        finally:
+            stop.set()
+            sock = box.get("sock")
+            if sock is not None:
+                with contextlib.suppress(OSError):
+                    sock.shutdown(socket.SHUT_RDWR)  # wakes the blocking recv
+            th.join(0.5)
+
+    def _read_thread(self, loop: asyncio.AbstractEventLoop, deliver: Callable[[CameraFrame], None],
+                     set_connected: Callable[[bool], None], stop: threading.Event, box: dict[str, socket.socket]) -> None:
+        """The reader thread: connect, read, stamp at ``recv``, reassemble, hand frames to the loop; reconnect."""
+
+        def post(fn: Callable[..., None], *args: object) -> bool:
+            try:
+                loop.call_soon_threadsafe(fn, *args)
+                return True
+            except RuntimeError:  # the loop is closed: the daemon is gone
+                stop.set()
+                return False
+
+        delay = self._backoff[0]
+        while not stop.is_set():
+            try:
+                sock = socket.create_connection((self.host, self.port), timeout=self.connect_timeout_s)
+            except OSError as e:
+                self.stats.note("connect_failed", f"connect to {self.host}:{self.port} failed: {e or type(e).__name__}")
+                stop.wait(delay)
+                delay = min(delay * 2, self._backoff[1])
+                continue
+            box["sock"] = sock
+            if stop.is_set():
+                sock.close()
+                return
+            sock.settimeout(self.read_timeout_s)
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            post(set_connected, True)
+            delay = self._backoff[0]
+            rd = CpxSocketReader(sock)
+            try:
+                while not stop.is_set():
+                    before = rd.bytes_received
+                    pk, t_recv = rd.packet()
+                    self.stats.bytes_received += rd.bytes_received - before
+                    if pk.function != CPXFunction.APP:
+                        continue
+                    frame = self._asm.feed(bytes(pk.data), now_mono=t_recv)
+                    if frame is not None and not post(deliver, frame):
+                        return
+            except (TimeoutError, _Closed, OSError, AiDeckError) as e:
+                if not stop.is_set():
+                    kind = "stalled" if isinstance(e, TimeoutError) else "interrupted"
+                    name = "TimeoutError" if isinstance(e, TimeoutError) else type(e).__name__
+                    self.stats.note(kind, f"stream interrupted: {name}: {e}")
+            finally:
+                self._asm.reset()
+                post(set_connected, False)
+                with contextlib.suppress(OSError):
+                    sock.close()
+                box.pop("sock", None)
+            if stop.is_set():
+                return
+            self.stats.reconnects += 1
+            stop.wait(delay)
+
+    async def _read_on_loop(self) -> AsyncIterator[CameraFrame]:
+        """``reader="loop"``: read on the event loop with asyncio streams (stamped when the loop reads the header)."""
         delay = self._backoff[0]
         while True:
             try:
@@ -264,8 +456,11 @@ class ImageStream:
 
     async def run(self, queue: asyncio.Queue[CameraFrame]) -> None:
         """Push frames into ``queue``; when it is full the frame is counted as dropped (never blocks the socket)."""
-        async for frame in self.frames():
+
+        def offer(frame: CameraFrame) -> None:
             try:
                 queue.put_nowait(frame)
             except asyncio.QueueFull:
                 self.stats.dropped_queue_full += 1
+
+        await self.pump(offer)

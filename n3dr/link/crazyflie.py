@@ -6,7 +6,10 @@ per-drone single-thread executor (which keeps command order). Every command has 
 and raises :class:`UavCommandError` on failure instead of returning a flag.
 
 Telemetry (``stateEstimate.*`` position/attitude, battery, supervisor) arrives through two
-log blocks and lands in :attr:`UavLink.latest` and in a bounded drop-oldest queue.
+log blocks and lands in :attr:`UavLink.latest` and in a bounded drop-oldest queue. Each sample is
+stamped with the host time of its *firmware* timestamp (:class:`FirmwareClock`: the log's ms clock
+plus the smallest recent arrival offset), so radio latency jitter and packets arriving in a burst
+do not shift where a pose lies in time.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import asyncio
 import contextlib
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -48,11 +52,51 @@ class UavCommandError(N3drError):
         self.reason = reason
 
 
+class FirmwareClock:
+    """Firmware log timestamps (24-bit ms, wrapping) → host monotonic seconds.
+
+    A log packet reaches the host some transport delay after its timestamp: ``arrival − ts`` is the
+    clock offset plus that delay. The smallest value over the last ``window_s`` (a sliding minimum)
+    is the offset plus the *least* delay, so ``ts + min`` stamps every sample as if it had come
+    through an idle link: a late or bunched packet keeps its true place in time. The window follows
+    clock drift (crystals: tens of ppm → < 1 ms over 5 s); a jump of the firmware clock (reboot)
+    restarts it.
+    """
+
+    WRAP_MS = 1 << 24
+
+    def __init__(self, window_s: float = 5.0, jump_s: float = 1.0) -> None:
+        self.window_s = window_s
+        self.jump_s = jump_s
+        self._mins: deque[tuple[float, float]] = deque()  # (arrival, offset), offsets increasing
+        self._last_ms: int | None = None
+        self._base_ms = 0
+
+    def host_time(self, t_arrival: float, ts_ms: int) -> float:
+        if self._last_ms is not None and ts_ms < self._last_ms - self.WRAP_MS // 2:
+            self._base_ms += self.WRAP_MS  # the 24-bit clock wrapped
+        self._last_ms = ts_ms
+        t_fw = (self._base_ms + ts_ms) / 1000.0
+        off = t_arrival - t_fw
+        if self._mins and (off < self._mins[0][1] - self.jump_s or off > self._mins[0][1] + self.jump_s):
+            self._mins.clear()  # the firmware clock jumped (reboot, or a link silent for a long time)
+            self._base_ms, self._last_ms = 0, ts_ms
+            t_fw = ts_ms / 1000.0
+            off = t_arrival - t_fw
+        while self._mins and self._mins[-1][1] >= off:
+            self._mins.pop()
+        self._mins.append((t_arrival, off))
+        while self._mins[0][0] < t_arrival - self.window_s:
+            self._mins.popleft()
+        return t_fw + self._mins[0][1]
+
+
 @dataclass(frozen=True)
 class Telemetry:
     """One state-estimate sample (world frame, metres, radians)."""
 
     t_mono: float
+    """Host monotonic time of the sample (its firmware timestamp mapped by :class:`FirmwareClock`)."""
     t_cf_ms: int
     position_m: tuple[float, float, float]
     yaw_rad: float
@@ -214,10 +258,12 @@ class UavLink:
         for v in ("kalman.varPX", "kalman.varPY", "kalman.varPZ"):
             power.add_variable(v, "float")
 
+        clock = FirmwareClock()
+
         def on_state(ts: int, data: dict[str, float], _lc: Any) -> None:
             b = self._battery
             sample = Telemetry(
-                time.monotonic(), ts,
+                clock.host_time(time.monotonic(), ts), ts,
                 (data["stateEstimate.x"], data["stateEstimate.y"], data["stateEstimate.z"]),
                 math.radians(data["stateEstimate.yaw"]),  # the log is in degrees
                 b.get("pm.vbat"), b.get("pm.batteryLevel"), b.get("pm.state"), b.get("supervisor.info"),

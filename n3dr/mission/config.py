@@ -30,6 +30,10 @@ class FlightConfig(Section):
     telemetry_record_hz: float = Field(2.0, gt=0.0, le=50.0, description="Rate at which telemetry is written to the session's telemetry.jsonl.")
     telemetry_timeout_s: float = Field(1.5, gt=0.1, le=30.0, description="No state estimate for this long: the link is lost (the firmware's watchdog stops the drone).")
     image_queue_size: int = Field(32, ge=1, le=4096, description="Frames waiting to be journaled per camera; a frame arriving at a full queue is counted and journaled as dropped.")
+    camera_reader: Literal["thread", "loop"] = Field(
+        "thread",
+        description="How each AI-deck stream is read: thread (a dedicated thread reads the socket and stamps each image at its header's recv, so a busy event loop cannot delay the stamp) or loop (asyncio on the daemon's loop; the stamp waits for the loop: the baseline of scripts/bench_stamps.py).",
+    )
     takeoff_min_battery_v: float = Field(3.8, ge=3.0, le=4.3, description="Pre-flight: smallest resting battery voltage to take off.")
     battery_low_hold_s: float = Field(1.0, ge=0.0, le=30.0, description="A UAV returns and lands once its loaded voltage stays below mission.battery_land_v this long.")
     preflight_timeout_s: float = Field(10.0, gt=0.0, le=120.0, description="Pre-flight: how long to wait for a converged estimate and a camera image.")

@@ -92,7 +92,8 @@ class MissionDaemon:
         self.uavs = m.active_uavs
         n = len(self.uavs)
         self.links = [UavLink(u.uri, cache_dir=cache_dir, command_timeout_s=m.command_timeout_s) for u in self.uavs]
-        self.streams = [ImageStream(u.aideck_host, u.aideck_port, bayer=m.camera.mode == "rgb") for u in self.uavs]
+        self.streams = [ImageStream(u.aideck_host, u.aideck_port, bayer=m.camera.mode == "rgb", reader=f.camera_reader)
+                        for u in self.uavs]
         self.histories = [PoseHistory() for _ in self.uavs]
         self.views = [UavView(u.name) for u in self.uavs]
         p = config.planning

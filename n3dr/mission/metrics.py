@@ -166,3 +166,48 @@ def mission_report(session: Path) -> dict[str, Any]:
     out["geometric_coverage"] = g["coverage"]
     out["completeness_1cm"] = completeness(session)
     return out
+
+
+def stamp_errors(session: Path) -> dict[str, Any]:
+    """How far each stored image's stamp is from its true exposure (simulated sessions).
+
+    Per stored frame, matched to the lab's frame of the same UAV exposed closest to its stamp:
+    ``stamp_error_s`` = host stamp (``t_capture``: header arrival minus the camera's fixed latency)
+    minus the true exposure; ``read_late_s`` = the host's header arrival minus the lab's send time
+    (what the host's own reading adds); ``position_error_m`` = recorded position vs the true one at the
+    exposure, beside the true speed there. Returns p50 / p95 / max of their absolute values and the
+    raw lists.
+    """
+    from n3dr.session import Session
+
+    frames, _ = Session.open(session).read_frames()
+    truth = read_jsonl(Path(session) / "truth" / "frames.jsonl").records
+    by_uav: dict[int, list[dict[str, Any]]] = {}
+    for r in truth:
+        by_uav.setdefault(int(r["uav"]), []).append(r)
+    err, late, pos_err, speed = [], [], [], []
+    for f in frames:
+        cands = by_uav.get(f.uav, [])
+        if not cands:
+            continue
+        t = min(cands, key=lambda r: abs(r["t_capture"] - f.t_capture))
+        err.append(f.t_capture - t["t_capture"])
+        late.append(f.t_capture + float(f.extra.get("capture_latency_s", 0.0)) - t["t"])
+        if f.pose is not None:
+            pos_err.append(float(np.linalg.norm(np.subtract(f.pose.position_m, t["position_m"]))))
+            j = cands.index(t)
+            nb = cands[j + 1] if j + 1 < len(cands) else cands[j - 1] if j > 0 else t
+            dts = abs(nb["t_capture"] - t["t_capture"])
+            speed.append(float(np.linalg.norm(np.subtract(nb["position_m"], t["position_m"]))) / dts if dts > 0 else 0.0)
+
+    def stats(v: list[float]) -> dict[str, float | None]:
+        a = np.abs(np.asarray(v, float))
+        if not a.size:
+            return {"p50": None, "p95": None, "max": None}
+        return {"p50": round(float(np.percentile(a, 50)), 4), "p95": round(float(np.percentile(a, 95)), 4),
+                "max": round(float(a.max()), 4)}
+
+    return {"n": len(err), "stamp_error_s": stats(err), "read_late_s": stats(late),
+            "position_error_m": stats(pos_err),
+            "stamp_errors_s": [round(x, 4) for x in err], "read_late_list_s": [round(x, 4) for x in late],
+            "position_errors_m": [round(x, 4) for x in pos_err], "true_speeds_mps": [round(x, 3) for x in speed]}

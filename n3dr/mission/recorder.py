@@ -79,7 +79,7 @@ class FrameRecorder:
         self.reserved = 0
         self.budget_reached = asyncio.Event()
         self.stopping = False
-        """Set at the end of the mission: the intake loops return at their next frame."""
+        """Set at the end of the mission: frames arriving after it are ignored (the intake tasks are then cancelled)."""
 
     @property
     def stored_total(self) -> int:
@@ -87,16 +87,12 @@ class FrameRecorder:
 
     # -- intake: never blocks the socket; a full queue is a counted, journaled drop
     async def intake(self, uav: int, stream: ImageStream) -> None:
+        """Feed camera ``uav``'s frames into its bounded queue until cancelled. The stream's reader
+        thread stamps each frame at its header's ``recv`` and hands it to the loop (``ImageStream.pump``)."""
         q, c = self.queues[uav], self.counts[uav]
-        frames = stream.frames()
-        try:
-            await self._intake(uav, frames, q, c)
-        finally:
-            await frames.aclose()
 
-    async def _intake(self, uav: int, frames: Any, q: asyncio.Queue[CameraFrame], c: CameraCounts) -> None:
-        async for frame in frames:
-            if self.stopping or cancel_requested():  # ends the task even when 3.11's wait_for swallowed its cancellation
+        def on_frame(frame: CameraFrame) -> None:  # on the loop, never blocks
+            if self.stopping:  # the mission is over: frames still arriving are not counted
                 return
             c.received += 1
             c.t_last_frame_mono = frame.t_complete_mono
@@ -106,6 +102,8 @@ class FrameRecorder:
             except asyncio.QueueFull:
                 c.dropped["queue_full"] += 1
                 self.session.journal_event("frame_dropped", uav=uav, reason="queue_full", t_wall=frame.t_wall)
+
+        await stream.pump(on_frame)
 
     def request(self, uav: int, kind: str) -> asyncio.Future[bool]:
         """Store the next frame exposed after now, whatever the spacing (bootstrap images)."""

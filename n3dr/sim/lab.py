@@ -90,6 +90,7 @@ class CameraStats:
     frames_truncated: int = 0
     frames_busy: int = 0  # captures skipped: the renderer was still busy with the previous frame
     frames_overrun: int = 0  # rendered too late for the fixed exposure-to-header latency: not sent
+    frames_late: int = 0  # rendered in time, but the sender woke too late for the fixed latency: not sent
     clients: int = 0
     rejected_clients: int = 0
 
@@ -211,7 +212,12 @@ class _Camera:
         fut = asyncio.get_running_loop().run_in_executor(self.pool, self._render, T_world_cam, vel, yaw_rate,
                                                          lab.faults.lens_covered(i, t))
         self._rendering = fut
-        return fut, t, time.time(), pos, T_world_cam
+        # the exposure is the instant of the state it renders: the physics clock's last step (up to one
+        # step behind now, more when the physics loop lags under load), the same clock the firmware's
+        # log timestamps use
+        t_state = lab.physics_time_s()
+        t_wall = time.time() - max(0.0, lab.sim_time_s() - t_state) / lab.sim.real_time_factor
+        return fut, t_state, t_wall, pos, T_world_cam
 
     async def _send_loop(self, outbox: asyncio.Queue) -> None:
         from n3dr.sim.aideck import corrupt_bytes, encode_image, frame_packets
@@ -231,6 +237,11 @@ class _Camera:
                 self.stats.frames_overrun += 1
                 continue
             await lab.sleep_until_sim(t_header)
+            if lab.sim_time_s() > t_header + CAMERA_LATENCY_SLACK_S:
+                # woke too late (the lab's loop was starved: CPU or the renderers holding the GIL): a real
+                # deck's exposure-to-header delay is fixed, so the frame is not sent rather than sent late
+                self.stats.frames_late += 1
+                continue
             w = self.writer
             if w is None:
                 continue
@@ -337,6 +348,10 @@ class VirtualLab:
         self.mocap_rng = np.random.default_rng([self.sim.seed, 13])
 
     # ------------------------------------------------------------------ clock
+    def physics_time_s(self) -> float:
+        """Simulation time of the last physics step: the instant the drones' state describes."""
+        return self._sim_t
+
     def sim_time_s(self) -> float:
         """Simulation seconds since start (wall time x real_time_factor)."""
         if not self.started:

@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import socket
 import struct
+import threading
+import time
 
 import numpy as np
 import pytest
@@ -142,3 +146,53 @@ def test_problems_are_counted_by_a_bounded_set_of_kinds() -> None:
     assert p["corrupt_header"] == 59 and p["truncated"] == 59 and p["undecodable"] == 1
     assert "size=" in asm.stats.examples["corrupt_header"]  # the last example of each kind is kept
     assert asm.stats.dropped_corrupt == 60 and asm.stats.dropped_truncated == 59
+
+
+def _one_frame_server(delay_s: float, sent: list[float]) -> tuple[int, threading.Thread]:
+    """A blocking AI-deck peer on its own thread: accept, wait ``delay_s``, send one frame (its header's send time → ``sent``)."""
+    img = (np.arange(W * H) % 256).astype(np.uint8).reshape(H, W)
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+
+    def serve() -> None:
+        conn, _ = srv.accept()
+        time.sleep(delay_s)
+        sent.append(time.monotonic())
+        conn.sendall(cpx_packet(header()))
+        conn.sendall(b"".join(cpx_packet(c, last=i == len(chunks(img.tobytes())) - 1) for i, c in enumerate(chunks(img.tobytes()))))
+        time.sleep(2.0)
+        conn.close()
+        srv.close()
+
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    return port, th
+
+
+@pytest.mark.parametrize("reader", ["thread", "loop"])
+async def test_header_stamp_is_its_arrival_even_while_the_loop_is_busy(reader: str) -> None:
+    # the daemon's loop can be busy for tens of ms (SfM hand-off, planning, the dashboard); here it is
+    # blocked for 0.5 s while the header arrives 0.2 s in: the reader thread stamps the header at its
+    # recv; reading on the loop stamps it when the loop gets round to it
+    sent: list[float] = []
+    port, th = _one_frame_server(0.2, sent)
+    stream = ImageStream("127.0.0.1", port, reader=reader)  # type: ignore[arg-type]
+    got = []
+    task = asyncio.ensure_future(stream.pump(got.append))
+    try:
+        await asyncio.wait_for(stream.connected.wait(), 3.0)
+        time.sleep(0.5)  # a busy loop
+        t_end = time.monotonic() + 3.0
+        while not got and time.monotonic() < t_end:
+            await asyncio.sleep(0.01)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    assert len(got) == 1 and len(sent) == 1
+    late_s = got[0].t_header_mono - sent[0]
+    if reader == "thread":
+        assert 0.0 <= late_s < 0.05, late_s  # loopback delivery + thread wake-up (≈ 0.1 ms idle)
+    else:
+        assert late_s > 0.25, late_s  # waited for the blocked loop (≈ 0.3 s here)
+    assert abs(got[0].t_wall - (time.time() - (time.monotonic() - got[0].t_header_mono))) < 0.01
