@@ -76,15 +76,16 @@ def test_static_two_uav_mission_poses_match_truth(sessions: Path) -> None:
         allow.append(0.012 + 0.5 * abs(dts[-1]))
     errs, dts, allow = np.array(errs), np.array(dts), np.array(allow)
     # stamp − exposure: what is left is the lab's send slack (≤ 30 ms, a later frame is not sent) and the
-    # host's recv wake-up. Measured (scripts/bench_stamps.py, docs/bench_stamps.json): max 40 ms quiet,
-    # 45 ms beside 2 busy processes on the 2 cores; reading on the event loop: up to 0.17 s (the full
-    # suite once delayed one header read by 69 ms). 60 ms keeps a margin and the match unambiguous.
-    bad = [(f.file, round(float(d), 4)) for f, d in zip(frames, dts, strict=True) if abs(d) >= 0.06]
+    # host's recv wake-up. Measured (scripts/bench_stamps.py → docs/bench_stamps.json, 2 shared cores):
+    # max 19 ms quiet, 55 ms beside 2 busy processes; reading on the event loop under that load: 0.25 s
+    # (the full suite once delayed one header read by 69 ms). 80 ms: that load + margin, below the half
+    # frame period (0.1 s) where the nearest-exposure match would become ambiguous.
+    bad = [(f.file, round(float(d), 4)) for f, d in zip(frames, dts, strict=True) if abs(d) >= 0.08]
     assert not bad, bad
     # position: most frames within noise + motion during the stamp error. The rest come from the pose
-    # source, not the stamp: while the daemon plans (a GIL-heavy thread on 2 cores) OptiTrack poses reach
-    # the drone late and the lab's estimator holds the last one up to 0.2 s (measured: ≤ 4 of 36 frames,
-    # worst 12 cm at 0.3-0.5 m/s)
+    # source, not the stamp: while the daemon merges and plans (GIL-heavy threads on 2 cores) OptiTrack
+    # poses reach the drone late and the lab's estimator holds the last one up to 0.2 s (measured over
+    # 7 runs: ≤ 4 of 33-36 frames beyond the bound, worst 12 cm at 0.3-0.5 m/s)
     over = [(f.file, round(float(e), 4), round(float(d), 4)) for f, e, d, a in zip(frames, errs, dts, allow, strict=True) if e > a]
     assert len(over) <= 0.2 * len(frames) and errs.max() < 0.15, over
     assert np.median(errs) < 0.01, errs.round(4)
