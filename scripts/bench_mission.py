@@ -83,6 +83,7 @@ def main() -> int:
     p.add_argument("--positioning", default="optitrack")
     p.add_argument("--no-loco", action="store_true", help="skip the loco latency/drop row")
     p.add_argument("--ingest-s", type=float, default=120.0, help="length of the 10 fps ingest memory run (0: skip)")
+    p.add_argument("--ingest-only", action="store_true", help="only the ingest run (no policy rows)")
     p.add_argument("--workdir", default="/tmp/n3dr-bench-mission")
     p.add_argument("--time-limit", type=float, default=150.0)
     p.add_argument("--set", action="append", default=[], metavar="K=V", help="extra config override for every run")
@@ -97,7 +98,9 @@ def main() -> int:
             for budget in (int(b) for b in a.budgets.split(",")):
                 for pol in a.policies.split(","):
                     plan.append((scene, seed, budget, pol, a.positioning))
-    if not a.no_loco:
+    if a.ingest_only:
+        plan = []
+    elif not a.no_loco:
         plan.append((a.scenes.split(",")[0], int(a.seeds.split(",")[0]), max(int(b) for b in a.budgets.split(",")), "algorithm1", "loco"))
     t_all = time.monotonic()
     for scene, seed, budget, pol, pos in plan:
@@ -123,7 +126,8 @@ def main() -> int:
         half = len(flying) // 2
         first = sum(m[1] for m in flying[:half]) / max(half, 1)
         last = sum(m[1] for m in flying[half:]) / max(len(flying) - half, 1)
-        ingest = {"label": f"2 UAVs x 10 fps for {a.ingest_s:.0f} s (shortened from 5 min)", "exit_code": rc,
+        short = " (shortened from 5 min)" if a.ingest_s < 300 else ""
+        ingest = {"label": f"2 UAVs x 10 fps for {a.ingest_s:.0f} s{short}", "exit_code": rc,
                   "images_received": sum(c["received"] for c in summ.get("images", [])),
                   "images_stored": rep.get("images"), "dropped": rep.get("dropped"), "rss_mb": mem,
                   "rss_first_half_mean_mb": round(first, 1), "rss_second_half_mean_mb": round(last, 1),
