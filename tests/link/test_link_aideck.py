@@ -196,3 +196,44 @@ async def test_header_stamp_is_its_arrival_even_while_the_loop_is_busy(reader: s
     else:
         assert late_s > 0.25, late_s  # waited for the blocked loop (≈ 0.3 s here)
     assert abs(got[0].t_wall - (time.time() - (time.monotonic() - got[0].t_header_mono))) < 0.01
+
+
+async def test_recorder_intake_through_the_reader_thread_counts_and_journals_drops(tmp_path) -> None:
+    # the thread hands frames to the loop; the recorder's bounded queue (1 here, nobody consuming)
+    # keeps the first and counts + journals every later one as dropped: nothing lost silently
+    from n3dr.geometry import CameraIntrinsics
+    from n3dr.mission.recorder import FrameRecorder
+    from n3dr.session import Session
+
+    img = (np.arange(W * H) % 256).astype(np.uint8).reshape(H, W)
+    srv = socket.create_server(("127.0.0.1", 0))
+    port = srv.getsockname()[1]
+
+    def serve() -> None:
+        conn, _ = srv.accept()
+        parts = chunks(img.tobytes())
+        for _ in range(5):
+            conn.sendall(cpx_packet(header()) + b"".join(cpx_packet(c, last=i == len(parts) - 1) for i, c in enumerate(parts)))
+        time.sleep(2.0)
+        conn.close()
+        srv.close()
+
+    threading.Thread(target=serve, daemon=True).start()
+    session = Session.create(tmp_path, "s")
+    rec = FrameRecorder(session, n_uavs=1, camera=CameraIntrinsics(W, H, 30.0, 30.0, W / 2, H / 2), mount_pitch_down_rad=0.0,
+                        source="sim", image_budget=10, queue_size=1, spacing_rad=0.1, radius_m=1.0,
+                        section_of=lambda p: 0, on_stored=lambda fr: None)
+    task = asyncio.ensure_future(rec.intake(0, ImageStream("127.0.0.1", port)))
+    try:
+        t_end = time.monotonic() + 5.0
+        while rec.counts[0].received < 5 and time.monotonic() < t_end:
+            await asyncio.sleep(0.02)
+    finally:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task
+    c = rec.counts[0]
+    assert c.received == 5 and rec.queues[0].qsize() == 1 and c.dropped["queue_full"] == 4
+    drops = [e for e in session.read_journal().records if e["event"] == "frame_dropped"]
+    assert len(drops) == 4 and all(e["reason"] == "queue_full" for e in drops)
+    assert c.std_last is not None and c.std_last > 50  # the pre-flight's "sees something" figure is computed
