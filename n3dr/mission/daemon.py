@@ -449,7 +449,10 @@ class MissionDaemon:
                 for i in range(len(self.uavs)):
                     bg.append(tg.create_task(self._pose_feed(i), name=f"pose-{i}"))
                     bg.append(tg.create_task(self.recorder.intake(i, self.streams[i]), name=f"camera-{i}"))
-                    bg.append(tg.create_task(self.recorder.consume(i, self.pilots[i], self.histories[i]), name=f"recorder-{i}"))
+                    # an image's pose: from OptiTrack's own stream when it is the source (every pose the host
+                    # receives, sub-mm, at its arrival), else from the drone's estimate (telemetry)
+                    poses = self.mocap.bodies[i].history if self.mocap is not None else self.histories[i]
+                    bg.append(tg.create_task(self.recorder.consume(i, self.pilots[i], poses), name=f"recorder-{i}"))
                     if self.mocap is not None:
                         bg.append(tg.create_task(self._mocap_forward(i), name=f"mocap-{i}"))
                 for coro, name in ((self._sfm_feed(), "sfm-feed"), (self._merges(), "merges"), (self._planner(), "planner"),

@@ -24,7 +24,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from n3dr.errors import N3drError
+from n3dr.geometry import R_to_rpy, quat_xyzw_to_R
+from n3dr.link.crazyflie import Telemetry
+from n3dr.link.hub import PoseHistory
 
 
 class MocapError(N3drError):
@@ -37,6 +42,8 @@ class BodyFeed:
     latest: tuple[tuple[float, float, float], tuple[float, float, float, float], float] | None = None
     """(position_m, quat_xyzw, t_mono) of the newest pose received."""
     new: asyncio.Event = field(default_factory=asyncio.Event)
+    history: PoseHistory = field(default_factory=PoseHistory)
+    """Every pose received (host time of its arrival): where the recorder looks an image's pose up."""
     forwarded: int = 0
     rate_hz: float = 0.0
     _window: list[float] = field(default_factory=list)
@@ -123,6 +130,8 @@ class MocapFeed:
             if b is not None:
                 b.latest = (p, q, t)  # type: ignore[assignment]
                 b.new.set()
+                roll, pitch, yaw = R_to_rpy(quat_xyzw_to_R(np.asarray(q, float)))
+                b.history.add(Telemetry(t, 0, p, yaw, roll_rad=roll, pitch_rad=pitch))
 
     async def forward(self, i: int, link: Any) -> None:
         """Send UAV ``i``'s newest pose to its drone for ever (newest wins)."""

@@ -71,24 +71,23 @@ def test_static_two_uav_mission_poses_match_truth(sessions: Path) -> None:
         t = min((r for r in truth if r["uav"] == f.uav), key=lambda r: abs(r["t_capture"] - f.t_capture))
         dts.append(f.t_capture - t["t_capture"])
         errs.append(float(np.linalg.norm(np.subtract(f.pose.position_m, t["position_m"]))))
-        # OptiTrack noise (sub-mm) + telemetry interpolation (≈ 1 cm) + the motion during the stamp error
+        # OptiTrack noise (sub-mm) + interpolation of its 120 Hz stream + the motion during the stamp error
         # at ≤ 0.5 m/s (the fastest the truth shows between orbit and ring changes)
         allow.append(0.012 + 0.5 * abs(dts[-1]))
     errs, dts, allow = np.array(errs), np.array(dts), np.array(allow)
     # stamp − exposure: what is left is the lab's send slack (≤ 30 ms, a later frame is not sent) and the
-    # host's recv wake-up. Measured (scripts/bench_stamps.py → docs/bench_stamps.json, 2 shared cores):
-    # max 19 ms quiet, 55 ms beside 2 busy processes; reading on the event loop under that load: 0.25 s
-    # (the full suite once delayed one header read by 69 ms). 80 ms: that load + margin, below the half
-    # frame period (0.1 s) where the nearest-exposure match would become ambiguous.
-    bad = [(f.file, round(float(d), 4)) for f, d in zip(frames, dts, strict=True) if abs(d) >= 0.08]
+    # host's recv wake-up. Measured (scripts/bench_stamps.py → docs/bench_stamps*.json, 2 shared cores):
+    # max 5-19 ms quiet, 44-55 ms beside 2 busy processes (once 0.12 s); reading on the event loop under
+    # that load: 0.25 s. 0.1 s = half the frame period: beyond it the nearest-exposure match is ambiguous.
+    bad = [(f.file, round(float(d), 4)) for f, d in zip(frames, dts, strict=True) if abs(d) >= 0.1]
     assert not bad, bad
-    # position: most frames within noise + motion during the stamp error. The rest come from the pose
-    # source, not the stamp: while the daemon merges and plans (GIL-heavy threads on 2 cores) OptiTrack
-    # poses reach the drone late and the lab's estimator holds the last one up to 0.2 s (measured over
-    # 7 runs: ≤ 4 of 33-36 frames beyond the bound, worst 12 cm at 0.3-0.5 m/s)
+    # position: the image's pose comes from the host's own OptiTrack stream at the exposure (sub-mm
+    # noise + interpolation), so every frame lies within 1.2 cm + the motion during its stamp error.
+    # Measured: max 4 mm quiet, 17 mm beside 2 busy processes (from the drone's estimate, as before:
+    # 67-69 mm, the drone's external pose arriving late while the daemon plans)
     over = [(f.file, round(float(e), 4), round(float(d), 4)) for f, e, d, a in zip(frames, errs, dts, allow, strict=True) if e > a]
-    assert len(over) <= 0.2 * len(frames) and errs.max() < 0.15, over
-    assert np.median(errs) < 0.01, errs.round(4)
+    assert not over, over
+    assert np.median(errs) < 0.003, errs.round(4)
     # hovering (the bootstrap images): no motion during the camera's latency, only OptiTrack noise and wobble
     boot = np.array([e for e, f in zip(errs, frames, strict=True) if "bootstrap" in f.extra])
     assert len(boot) == 4 and np.all(boot < 0.005), boot

@@ -53,6 +53,12 @@ def test_natnet_poses_reach_the_drone_with_send_extpose(tmp_path) -> None:
             est = link.latest.position_m  # the estimator follows the external pose (sub-mm noise)
             assert np.linalg.norm(np.subtract(est, p)) < 0.003
             assert feed.bodies[0].latest is not None  # both rigid bodies are in the stream
+            # every pose received is kept for the recorder's look-up at an image's exposure (120 Hz for 2 s)
+            h = b.history
+            assert len(h) >= 150
+            at = h.attitude_at(time.monotonic() - 0.5)
+            assert at is not None and np.linalg.norm(np.subtract(at[0], p)) < 0.003  # it stands still: sub-mm noise
+            assert abs(at[1]) < 0.05 and abs(at[2]) < 0.05  # level on its legs
             fwd.cancel()
         finally:
             feed.stop()
