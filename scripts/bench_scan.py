@@ -47,11 +47,15 @@ ROWS: dict[str, list[str]] = {
     "before": [
         "mission.orbit_radius_m=1.0", "mission.altitude_m=1.0", "mission.tau_coverage=300",
         "planning.coverage_voxel_m=0.0001", "planning.visibility_from_cameras=false", "sfm.object_roi=false",
+        "sfm.roi_margin_m=0.05",
     ],
+    "margin5cm": ["sfm.roi_margin_m=0.05"],
 }
 """Configuration rows: ``--set`` expressions on the default configuration. ``before`` counts
 raw points (a 0.1 mm voxel keeps every SfM point) with the old fixed τ and the arc visibility
-rule; the planner's adaptive clustering cannot be turned off (it applies to both rows)."""
+rule; the planner's adaptive clustering cannot be turned off (it applies to both rows).
+``margin5cm`` is the default configuration with stop 17's fixed 5 cm ROI margin (the default is
+now ``auto``: 1.5 cm for OptiTrack priors)."""
 
 
 def _truth_centres(cap: Path) -> dict[str, np.ndarray]:
@@ -159,7 +163,10 @@ def main(argv: list[str] | None = None) -> int:
         for pos in args.positioning.split(","):
             for name in args.rows.split(","):
                 cfg = load_config(sets=ROWS[name] + args.sets)
-                cap = work / f"{scene}_{pos}_{name}" / "capture"
+                # rows that fly the same orbit share one capture (only the replays differ)
+                geom = "before" if any(x.startswith("mission.") for x in ROWS[name]) else "new"
+                cap = work / f"{scene}_{pos}_{geom}" / "capture"
+                rdir = work / f"{scene}_{pos}_{name}"
                 t0 = time.perf_counter()
                 if not (cap / "truth" / "transforms.json").exists():
                     shutil.rmtree(cap, ignore_errors=True)
@@ -172,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
                 head = {"scene": scene, "positioning": pos, "row": name, "sets": ROWS[name] + args.sets,
                         "radius_m": round(orbit["radius_m"], 3), "ring_altitudes_m": [round(a, 3) for a in orbit["ring_altitudes_m"]],
                         "render_s": round(render_s, 1)}
-                full = _run_one(cap, cfg, None, cap.parent / "full", ref, truth, pos, 2)
+                full = _run_one(cap, cfg, None, rdir / "full", ref, truth, pos, 2)
                 results.append({**head, "orbit": "full", **full})
                 _print(results[-1])
                 if not args.no_half:
@@ -183,7 +190,7 @@ def main(argv: list[str] | None = None) -> int:
                         x, y = truth[f.key][:2] - c[:2]
                         return f.uav == 0 and 0.0 <= float(np.mod(np.arctan2(y, x), 2 * np.pi)) < np.pi
 
-                    half = _run_one(cap, cfg, first_half, cap.parent / "half", ref, truth, pos, 1)
+                    half = _run_one(cap, cfg, first_half, rdir / "half", ref, truth, pos, 1)
                     results.append({**head, "orbit": "half (UAV 0)", **half})
                     _print(results[-1])
                 if args.json:

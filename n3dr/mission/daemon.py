@@ -336,7 +336,8 @@ class MissionDaemon:
         extended = "prior_T_world_cam" in inspect.signature(Frame).parameters  # interface 2 (#11)
         while True:
             fr = await self._stored.get()
-            kw: dict[str, Any] = {"prior_T_world_cam": fr.prior_T_world_cam} if extended else {}
+            kw: dict[str, Any] = ({"prior_T_world_cam": fr.prior_T_world_cam, "prior_source": fr.prior_source}
+                                  if extended else {})
             await self.sfm.submit(Frame(fr.key, fr.path, fr.uav, fr.section, fr.camera, fr.prior_m, **kw))
 
     async def _merges(self) -> None:

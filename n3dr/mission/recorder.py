@@ -51,6 +51,7 @@ class StoredFrame:
     prior_m: tuple[float, float, float]
     prior_T_world_cam: np.ndarray
     t_in_mono: float
+    prior_source: str | None = None
 
 
 class FrameRecorder:
@@ -175,7 +176,7 @@ class FrameRecorder:
             self.budget_reached.set()
         T = make_T(R, np.asarray(pos, float)) @ self.T_body_cam
         self.on_stored(StoredFrame(uav, rec.file, str(self.session.resolve(rec.file)), section, self.camera,
-                                   tuple(float(v) for v in pos), T, frame.t_header_mono))  # type: ignore[arg-type]
+                                   tuple(float(v) for v in pos), T, frame.t_header_mono, self.source))  # type: ignore[arg-type]
         return None
 
     def report_skips(self) -> None:

@@ -36,6 +36,16 @@ class PreprocessConfig(Section):
     )
 
 
+ROI_MARGIN_AUTO_M: dict[str, float] = {"optitrack": 0.015}
+"""``sfm.roi_margin_m = "auto"``: the ROI's box margin per position source, metres. Motion capture
+is good to millimetres (1.5 cm covers it and the camera mount's calibration); Loco/UWB priors
+(biased by up to ~10 cm, partly absorbed by the slack of the ROI's bounding rectangle) and
+unknown sources get :data:`ROI_MARGIN_DEFAULT_M`. Measured (bench_scan, printed, OptiTrack, 20
+images): a 5 cm margin spends 361 of an image's 717 ROI features on the object, 1.5 cm 441 of the
+~470 DoG extrema the object offers (docs/scan.md)."""
+ROI_MARGIN_DEFAULT_M = 0.05
+
+
 class SfmConfig(Section):
     """Streaming incremental SfM on a process pool (pycolmap)."""
 
@@ -145,8 +155,9 @@ class SfmConfig(Section):
         True,
         description="With an object volume and camera pose priors: rank features by the object's projected box (ROI) and export the object's tracks.",
     )
-    roi_margin_m: float = Field(
-        0.05, ge=0.0, description="The object box is grown by this before projection (pose-prior uncertainty), metres."
+    roi_margin_m: float | Literal["auto"] = Field(
+        "auto",
+        description="The object box is grown by this before projection (pose-prior uncertainty), metres; auto: by the frame's position source (optitrack 0.015, any other 0.05; n3dr.nearrt.config.ROI_MARGIN_AUTO_M).",
     )
     roi_margin_px: float = Field(6.0, ge=0.0, description="The projected ROI is grown by this many pixels.")
     roi_outside_fraction: float = Field(
@@ -166,3 +177,9 @@ class SfmConfig(Section):
         0.10, ge=0.0,
         description="With object_roi and an object volume: points.ply keeps the points inside the volume grown by this, metres (Loco priors are biased by up to ~0.1 m).",
     )
+
+    def roi_margin_for(self, source: str | None) -> float:
+        """The ROI's box margin, metres, for a frame whose position prior came from ``source``."""
+        if self.roi_margin_m != "auto":
+            return float(self.roi_margin_m)
+        return ROI_MARGIN_AUTO_M.get(source or "", ROI_MARGIN_DEFAULT_M)

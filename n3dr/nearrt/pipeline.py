@@ -82,6 +82,9 @@ class Frame:
     """(4, 4) camera pose prior (OpenCV camera → world) from the UAV pose and the camera mount
     (:func:`~n3dr.nearrt.roi.pose_prior_T_world_cam`); with the pipeline's ``object_box_m`` it
     gives the image's ROI. ``None`` or not a finite rigid 4x4 = no ROI."""
+    prior_source: str | None = None
+    """Where the prior came from (``optitrack``, ``loco``, …: the frame record's ``pose.source``);
+    sets the ROI's margin when ``sfm.roi_margin_m`` is auto."""
 
 
 @dataclass(frozen=True)
@@ -316,7 +319,7 @@ class SfmPipeline:
             return None
         c, h = self.object_box_m
         roi = project_box_roi(fr.prior_T_world_cam, fr.camera.K, fr.camera.width, fr.camera.height, c, h,
-                              margin_m=self.cfg.roi_margin_m, margin_px=self.cfg.roi_margin_px)
+                              margin_m=self.cfg.roi_margin_for(fr.prior_source), margin_px=self.cfg.roi_margin_px)
         self.roi_frames += 1
         return roi
 

@@ -188,10 +188,11 @@ def frames_from_session(session: Session) -> ReplaySource:
         except ValueError:
             key = r.file
         prior = tuple(r.pose.position_m) if r.pose is not None else None
+        source = r.pose.source if r.pose is not None else None
         T_prior = None
         if r.pose is not None and r.pose.is_finite():
             T_prior = pose_prior_T_world_cam(np.asarray(r.pose.position_m), r.pose.yaw_rad, r.pose.quat_xyzw, T_body_cam)
-        frames.append(Frame(key, str(path), r.uav, r.section, r.camera, prior, T_prior))  # type: ignore[arg-type]
+        frames.append(Frame(key, str(path), r.uav, r.section, r.camera, prior, T_prior, source))  # type: ignore[arg-type]
     box = session_object_box(session, skipped)
     return ReplaySource(frames, root, skipped, object_box_m=box)
 

@@ -147,3 +147,30 @@ def test_extraction_spends_the_budget_in_the_roi(tmp_path: Path) -> None:
     x0, y0 = kp0[:, 0], kp0[:, 1]
     assert (((x0 >= 100) & (x0 < 220) & (y0 >= 60) & (y0 < 180)).mean()) < 0.35
     assert cfg.object_roi
+
+
+def test_roi_margin_follows_the_position_source(tmp_path: Path) -> None:
+    """auto: motion capture (mm-accurate) gets a 1.5 cm margin, Loco and unknown sources 5 cm."""
+    from n3dr.nearrt.pipeline import Frame, SfmPipeline
+
+    cfg = SfmConfig()
+    assert cfg.roi_margin_m == "auto"
+    assert cfg.roi_margin_for("optitrack") == pytest.approx(0.015)
+    assert cfg.roi_margin_for("loco") == pytest.approx(0.05) and cfg.roi_margin_for(None) == pytest.approx(0.05)
+    assert SfmConfig(roi_margin_m=0.08).roi_margin_for("optitrack") == pytest.approx(0.08)
+    with pytest.raises(ValueError):
+        SfmConfig(roi_margin_m="tight")
+    # the pipeline projects each frame's box with its own source's margin
+    box = (np.array([0.0, 0.0, 1.0]), np.array([0.1, 0.1, 0.1]))
+    pipe = SfmPipeline(SfmConfig(roi_margin_px=0.0), work_dir=tmp_path / "w", image_root=tmp_path, merges_dir=tmp_path / "m",
+                       object_box_m=box)
+    from n3dr.geometry import CameraIntrinsics
+
+    cam = CameraIntrinsics(320, 240, 100.0, 100.0, 160.0, 120.0, (0.0, 0.0, 0.0, 0.0))
+    T = pose_prior_T_world_cam(np.array([1.0, 0.0, 1.0]), math.pi, None, body_to_camera_mount(0.0))
+    widths = {}
+    for src in ("optitrack", "loco"):
+        x0, _, x1, _ = pipe._roi(Frame("a.png", "a.png", camera=cam, prior_T_world_cam=T, prior_source=src))
+        widths[src] = x1 - x0
+    # near face at 1 - 0.1 - margin: 2 * 100 * (0.1 + m) / (0.9 - m) = 26.9 px (1.5 cm) and 35.3 px (5 cm)
+    assert 26 <= widths["optitrack"] <= 29 and 34 <= widths["loco"] <= 37
