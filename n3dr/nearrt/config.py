@@ -45,6 +45,19 @@ images): a 5 cm margin spends 361 of an image's 717 ROI features on the object, 
 ~470 DoG extrema the object offers (docs/scan.md)."""
 ROI_MARGIN_DEFAULT_M = 0.05
 
+BREAK_PRIOR_ERROR_AUTO_M: dict[str, float] = {"optitrack": 0.05}
+"""``sfm.break_max_prior_error_m = "auto"``: per position source, the median camera-to-prior
+distance beyond which the live model counts as broken. A sound model sits within ~1 mm of
+OptiTrack priors, so 5 cm is broken (bench_scan, tall, two rings: a model whose upper ring
+registered 11–14 cm off was kept under the generic 0.5 m); Loco priors are biased and noisy by
+~0.1 m, so :data:`BREAK_PRIOR_ERROR_DEFAULT_M` for them and unknown sources."""
+BREAK_PRIOR_ERROR_DEFAULT_M = 0.5
+
+PRIOR_CHECK_SOURCES = frozenset({"optitrack"})
+"""Position sources accurate enough (~1 cm) to check verified image pairs against the epipolar
+geometry of their pose priors (``sfm.pair_prior_max_epipolar_px``); Loco's ~0.1 m is not at
+the few-centimetre baselines of neighbouring images."""
+
 
 class SfmConfig(Section):
     """Streaming incremental SfM on a process pool (pycolmap)."""
@@ -87,6 +100,10 @@ class SfmConfig(Section):
     match_loop_max: int = Field(12, ge=0, description="Without a position prior: at most this many loop-closure candidates.")
     verify_max_error_px: float = Field(4.0, gt=0.0, description="RANSAC threshold of two-view verification, pixels.")
     verify_min_inliers: int = Field(15, ge=5, description="Minimum verified matches for an image pair to count.")
+    pair_prior_max_epipolar_px: float = Field(
+        8.0, ge=0.0,
+        description="A verified pair of two images with accurate pose priors (position source in PRIOR_CHECK_SOURCES: optitrack) is rejected when its inliers lie a median of more than this from the priors' epipolar lines, pixels (0: off). Catches look-alike views that verify (tall, two rings: one 170-inlier pair across the rings, 20+ px off, deformed the model).",
+    )
     init_min_num_inliers: int = Field(50, ge=10, description="Bootstrap: minimum inliers of the initial image pair.")
     init_min_tri_angle_deg: float = Field(
         4.0, gt=0.0, description="Bootstrap from the two UAVs' front images: minimum triangulation angle (10 cm apart at 1 m is ~6 deg)."
@@ -143,8 +160,9 @@ class SfmConfig(Section):
         0.34, ge=0.0, le=1.0,
         description="The model counts as broken when fewer of the ingested images are registered (two UAVs starting apart register ~half early on).",
     )
-    break_max_prior_error_m: float = Field(
-        0.5, gt=0.0, description="The model counts as broken when the median camera-to-prior distance exceeds this."
+    break_max_prior_error_m: float | Literal["auto"] = Field(
+        "auto",
+        description="The model counts as broken when the median camera-to-prior distance exceeds this, metres; auto: by the position sources of the images (optitrack 0.05, any other 0.5; n3dr.nearrt.config.BREAK_PRIOR_ERROR_AUTO_M).",
     )
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = Field(
         "PINHOLE", description="COLMAP camera model for cameras with known intrinsics."
@@ -183,3 +201,11 @@ class SfmConfig(Section):
         if self.roi_margin_m != "auto":
             return float(self.roi_margin_m)
         return ROI_MARGIN_AUTO_M.get(source or "", ROI_MARGIN_DEFAULT_M)
+
+    def break_prior_error_for(self, sources: set[str | None]) -> float:
+        """The broken-model threshold, metres, for a model whose priors came from ``sources`` (the loosest wins)."""
+        if self.break_max_prior_error_m != "auto":
+            return float(self.break_max_prior_error_m)
+        if not sources:
+            return BREAK_PRIOR_ERROR_DEFAULT_M
+        return max(BREAK_PRIOR_ERROR_AUTO_M.get(s or "", BREAK_PRIOR_ERROR_DEFAULT_M) for s in sources)

@@ -235,6 +235,32 @@ def load_in_roi(path: str) -> np.ndarray | None:
 
 
 
+def prior_epipolar_error_px(T_world_cam1: np.ndarray, T_world_cam2: np.ndarray, cam1: Any, cam2: Any,
+                            xy1: np.ndarray, xy2: np.ndarray, matches: np.ndarray) -> float:
+    """Median distance, pixels, of matched keypoints to the epipolar lines of two camera pose priors.
+
+    ``T_world_cam*`` (4, 4) OpenCV camera → world; ``cam*`` pycolmap cameras (pinhole part
+    used); ``xy*`` (N*, 2) keypoints in COLMAP's convention (pixel centres at +0.5);
+    ``matches`` (M, 2) indices. A correct pair sits within the priors' error (OptiTrack: ~1 cm
+    → ~2–3 px at 0.7 m); a false one (a look-alike view) tens of pixels off.
+    """
+    if len(matches) == 0:
+        return float("inf")
+    T21 = np.linalg.inv(T_world_cam2) @ T_world_cam1  # cam1 → cam2
+    R, t = T21[:3, :3], T21[:3, 3]
+    if np.linalg.norm(t) < 1e-6:
+        return 0.0  # no baseline: any correspondence is consistent
+    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    K1, K2 = np.asarray(cam1.calibration_matrix()), np.asarray(cam2.calibration_matrix())
+    F = np.linalg.inv(K2).T @ tx @ R @ np.linalg.inv(K1)
+    m = np.asarray(matches, np.int64)
+    x1 = np.column_stack([xy1[m[:, 0]] - 0.5, np.ones(len(m))])
+    x2 = np.column_stack([xy2[m[:, 1]] - 0.5, np.ones(len(m))])
+    lines = x1 @ F.T
+    d = np.abs(np.sum(lines * x2, axis=1)) / np.maximum(np.hypot(lines[:, 0], lines[:, 1]), 1e-12)
+    return float(np.median(d))
+
+
 def match_image(job: MatchJob) -> MatchResult:
     """Worker job: match the new image against ``job.others`` and verify each pair.
 
@@ -248,7 +274,9 @@ def match_image(job: MatchJob) -> MatchResult:
     tvo.min_num_inliers = int(job.settings.min_inliers)
     tvo.ransac.max_error = float(job.settings.max_error_px)
     pairs: list[tuple[str, str, np.ndarray, Any]] = []
-    for other_key, other_path, other_cam in job.others:
+    rejected = 0
+    check = job.settings.prior_max_epipolar_px > 0 and job.prior_T is not None
+    for n_other, (other_key, other_path, other_cam) in enumerate(job.others):
         try:
             kp_o, d_o = load_features(other_path)
         except (OSError, ValueError, KeyError):
@@ -262,6 +290,15 @@ def match_image(job: MatchJob) -> MatchResult:
         )
         if len(tvg.inlier_matches) < job.settings.min_inliers:
             continue
+        other_T = job.other_prior_T[n_other] if check and n_other < len(job.other_prior_T) else None
+        if other_T is not None:
+            err = prior_epipolar_error_px(
+                np.asarray(other_T, float).reshape(4, 4), np.asarray(job.prior_T, float).reshape(4, 4),
+                camera_from_spec(other_cam), cam_new, kp_o[:, :2], kp_new[:, :2], np.asarray(tvg.inlier_matches),
+            )
+            if err > job.settings.prior_max_epipolar_px:
+                rejected += 1
+                continue
         pairs.append((other_key, job.key, np.asarray(matches, dtype=np.uint32), tvg))
     out = Path(job.out_path)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -269,4 +306,4 @@ def match_image(job: MatchJob) -> MatchResult:
     with open(tmp, "wb") as f:
         pickle.dump(pairs, f, protocol=pickle.HIGHEST_PROTOCOL)
     os.replace(tmp, out)
-    return MatchResult(job.key, str(out), len(job.others), len(pairs), time.perf_counter() - t0)
+    return MatchResult(job.key, str(out), len(job.others), len(pairs), time.perf_counter() - t0, rejected)

@@ -104,6 +104,9 @@ class FeatureResult:
 class MatchSettings:
     max_error_px: float
     min_inliers: int
+    prior_max_epipolar_px: float = 0.0
+    """A verified pair whose inliers lie a median of more than this from the epipolar lines of
+    the two images' pose priors is rejected (0: no check; only priors accurate enough are sent)."""
 
 
 @dataclass(frozen=True)
@@ -115,6 +118,10 @@ class MatchJob:
     """(key, feature_path, camera) of each image to match the new one against."""
     out_path: str
     settings: MatchSettings
+    prior_T: tuple[float, ...] | None = None
+    """The new image's camera pose prior ``T_world_cam`` (16 floats, row-major) when accurate enough to check pairs."""
+    other_prior_T: tuple[tuple[float, ...] | None, ...] = ()
+    """The same for each of ``others`` (empty: none)."""
 
 
 @dataclass(frozen=True)
@@ -124,6 +131,8 @@ class MatchResult:
     n_pairs: int
     n_verified: int
     elapsed_s: float
+    n_prior_rejected: int = 0
+    """Verified pairs rejected by the pose-prior check."""
 
 
 @dataclass(frozen=True)
@@ -135,6 +144,8 @@ class ImageItem:
     feature_path: str
     camera: CameraSpec
     prior_m: tuple[float, float, float] | None
+    prior_source: str | None = None
+    """Where the prior came from (``optitrack``, ``loco``, …), or None."""
 
 
 @dataclass(frozen=True)

@@ -63,6 +63,8 @@ class LiveModel:
         self.id_of: dict[str, int] = {}
         self.uav_of: dict[str, int] = {}
         self.prior_of: dict[str, np.ndarray] = {}
+        self.source_of: dict[str, str | None] = {}
+        """Position source of each image's prior (sets the broken-model threshold)."""
         self.order: list[str] = []
         self.pending: dict[int, int] = {}
         self.given_up: set[int] = set()
@@ -73,6 +75,8 @@ class LiveModel:
         self._cache_dirty = True
         self._global_num_reg = 0
         self._resolved_at = 0
+        self._resolved_reg = 0
+        """Images in the database / registered at the last re-solve (a re-solve waits for growth)."""
         self._requeued_at = 0
         self._auto_init_at = 0
         self._merges = 0
@@ -100,6 +104,7 @@ class LiveModel:
                 self.uav_of[d["key"]] = int(d["uav"])
                 if d.get("prior_m") is not None:
                     self.prior_of[d["key"]] = np.asarray(d["prior_m"], dtype=float)
+                    self.source_of[d["key"]] = d.get("source")
                 if not d.get("known", True):
                     self._known_intrinsics = False
         for im in self.db.read_all_images():
@@ -172,10 +177,12 @@ class LiveModel:
             self.id_of[item.key] = iid
             self.order.append(item.key)
             with open(self.work_dir / "images.jsonl", "a") as f:
-                f.write(json.dumps({"key": item.key, "uav": item.uav, "prior_m": list(item.prior_m) if item.prior_m else None, "known": item.camera.known}) + "\n")
+                f.write(json.dumps({"key": item.key, "uav": item.uav, "prior_m": list(item.prior_m) if item.prior_m else None,
+                                    "source": item.prior_source, "known": item.camera.known}) + "\n")
         self.uav_of[item.key] = item.uav
         if item.prior_m is not None and self.cfg.use_pose_priors:
             self.prior_of[item.key] = np.asarray(item.prior_m, dtype=float)
+            self.source_of[item.key] = item.prior_source
         if not item.camera.known:
             self._known_intrinsics = False
         flags = load_in_roi(item.feature_path)
@@ -488,16 +495,21 @@ class LiveModel:
     def _broken(self, prior_err: float | None) -> str | None:
         """Why the live model counts as broken (so a from-scratch solve may help), or None.
 
-        A re-solve is only tried again once the database has grown by half since the last
-        one: images that a full solve could not register either are not a reason to loop.
+        A re-solve for too few registered images is only tried again once the database has
+        grown by half since the last one (images that a full solve could not register either
+        are not a reason to loop); one for a model off its priors once the *registered* images
+        have grown by half (a model that registered well and then deformed — observed on two
+        rings, every camera 12–15 cm off its OptiTrack prior, after a backlog re-solve had
+        been spent on the first merge).
         """
         n_in = len(self.id_of)
-        if n_in < 1.5 * max(self._resolved_at, 1) and self._resolved_at > 0:
-            return None
-        if n_in >= 12 and self._num_reg() < self.cfg.break_min_registered_ratio * n_in:
+        grown_db = self._resolved_at == 0 or n_in >= 1.5 * self._resolved_at
+        grown_reg = self._resolved_at == 0 or self._num_reg() >= 1.5 * max(self._resolved_reg, 1)
+        if grown_db and n_in >= 12 and self._num_reg() < self.cfg.break_min_registered_ratio * n_in:
             return f"only {self._num_reg()} of {n_in} images registered"
-        if prior_err is not None and prior_err > self.cfg.break_max_prior_error_m:
-            return f"median camera-to-prior distance {prior_err:.2f} m"
+        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
+        if (grown_db or grown_reg) and prior_err is not None and prior_err > limit:
+            return f"median camera-to-prior distance {prior_err:.2f} m > {limit:.2f} m"
         return None
 
     def resolve_from_scratch(self) -> float:
@@ -515,6 +527,7 @@ class LiveModel:
             reg = set(rec.reg_image_ids())
             self.pending = {i: 0 for i in self.id_of.values() if i not in reg and i not in self.given_up}
             self._global_num_reg = rec.num_reg_images()
+        self._resolved_reg = self._num_reg()
         return dt
 
     def merge(self, iteration: int, out_dir: str) -> MergeReport:

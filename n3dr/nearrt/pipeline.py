@@ -38,7 +38,7 @@ import numpy as np
 
 from n3dr.errors import InputError, N3drError
 from n3dr.geometry import CameraIntrinsics
-from n3dr.nearrt.config import SfmConfig
+from n3dr.nearrt.config import PRIOR_CHECK_SOURCES, SfmConfig
 from n3dr.nearrt.jobs import (
     CameraSpec,
     ExtractJob,
@@ -157,6 +157,8 @@ class SfmPipeline:
         self.object_box_m = _as_box(object_box_m)
         self.roi_frames = 0
         """Frames that got a ROI (their features were spent on the object first)."""
+        self.pairs_prior_rejected = 0
+        """Verified image pairs rejected by the pose-prior check (sfm.pair_prior_max_epipolar_px)."""
         self.workers = ProcessPool(cfg.workers, initializer=worker_init, retries=cfg.job_retries, name="sfm-workers")
         self.owner = ProcessPool(
             1,
@@ -186,12 +188,14 @@ class SfmPipeline:
             roi_outside_fraction=cfg.roi_outside_fraction,
             roi_contrast_threshold=cfg.roi_contrast_threshold,
         )
-        self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers)
+        self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers, cfg.pair_prior_max_epipolar_px)
         self._keys: set[str] = set()
         self._digests: dict[str, str] = {}
         self._last_checked: asyncio.Future[None] | None = None
         self._ingested: list[tuple[str, str, CameraSpec]] = []
         self._ingested_priors: list[tuple[float, float, float] | None] = []
+        self._ingested_T: list[tuple[float, ...] | None] = []
+        """Camera pose priors accurate enough to check pairs with (PRIOR_CHECK_SOURCES), per ingested image."""
         self._since_merge: list[_Pending] = []
         self._reg_waiters: dict[str, asyncio.Future[bool]] = {}
         self._register_wake = asyncio.Event()
@@ -313,6 +317,13 @@ class SfmPipeline:
         return rep
 
     # -- internals
+    def _checkable_prior(self, fr: Frame) -> tuple[float, ...] | None:
+        """``fr``'s camera pose prior (16 floats) when its source is accurate enough to check pairs, else None."""
+        if self.cfg.pair_prior_max_epipolar_px <= 0 or fr.prior_source not in PRIOR_CHECK_SOURCES:
+            return None
+        T = as_rigid_transform(fr.prior_T_world_cam)
+        return None if T is None else tuple(float(v) for v in np.asarray(T, float).ravel())
+
     def _roi(self, fr: Frame) -> tuple[int, int, int, int] | None:
         """The object's ROI in ``fr`` (projection of ``object_box_m``), or None when unknown."""
         if not self.cfg.object_roi or self.object_box_m is None or fr.camera is None or fr.prior_T_world_cam is None:
@@ -380,7 +391,7 @@ class SfmPipeline:
                 else CameraSpec.unknown(res.width, res.height)
             )
             assert res.feature_path is not None
-            await self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m))
+            await self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m, fr.prior_source))
             cands = select_match_candidates(
                 fr.prior_m, self._ingested_priors,
                 n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
@@ -389,15 +400,19 @@ class SfmPipeline:
                 n_wide=self.cfg.match_wide, wide_distance_m=self.cfg.match_wide_distance_m,
             )
             others = tuple(self._ingested[i] for i in cands)
+            prior_T = self._checkable_prior(fr)
+            other_T = tuple(self._ingested_T[i] for i in cands) if prior_T is not None else ()
             self._ingested.append((fr.key, res.feature_path, spec))
             self._ingested_priors.append(fr.prior_m)
+            self._ingested_T.append(prior_T)
             path = None
             if others:
                 mr: MatchResult = await self.workers.run(
                     call_sfm, "match_image",
                     MatchJob(fr.key, res.feature_path, spec, others,
-                             str(self.work_dir / "matches" / (fr.key + ".pkl")), self._match_settings),
+                             str(self.work_dir / "matches" / (fr.key + ".pkl")), self._match_settings, prior_T, other_T),
                 )
+                self.pairs_prior_rejected += mr.n_prior_rejected
                 self.timings["match_s"] += mr.elapsed_s
                 path = mr.out_path
             waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
@@ -600,6 +615,7 @@ def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: fl
             "points_in_object": final.points_in_object,
             "object_points": final.object_points,
             "roi_frames": pipeline.roi_frames,
+            "pairs_prior_rejected": pipeline.pairs_prior_rejected,
             "mean_reproj_error_px": final.mean_reproj_error_px,
             "aligned": final.aligned,
             "prior_error_median_m": final.prior_error_median_m,

@@ -88,3 +88,48 @@ def test_candidates_without_priors_add_loop_closure() -> None:
     assert c == [16, 20, 24, 25, 26, 27, 28, 29]
     assert select_match_candidates(None, [], n_neighbors=3, n_recent=2, n_recent_no_prior=5,
                                    loop_stride=4, loop_max=3) == []
+
+
+def test_prior_epipolar_error_accepts_a_true_pair_and_rejects_a_look_alike() -> None:
+    """The pose-prior check of a verified pair (sfm.pair_prior_max_epipolar_px = 8 px).
+
+    Two cameras 8 cm apart on a 0.7 m orbit: the true correspondences sit on the priors'
+    epipolar lines (< 0.5 px with 0.3 px keypoint noise; a 1 cm prior error adds ~2–3 px). The
+    false pair of the tall scene: a camera of the upper ring (0.45 m higher: vertical epipolar
+    lines) "matched" to a look-alike view of the lower ring 40° round the orbit (a body of
+    revolution looks alike from every side): its keypoints lie a median 15.8 px across those
+    lines (> 8 px). (A displacement *along* the lines,
+    e.g. a look-alike on the same ring, is beyond any epipolar check.)
+    """
+    from n3dr.geometry import CameraIntrinsics, pose_from_position_yaw
+    from n3dr.nearrt.colmap import camera_from_spec
+    from n3dr.nearrt.features import prior_epipolar_error_px
+    from n3dr.nearrt.jobs import CameraSpec
+
+    cam = camera_from_spec(CameraSpec.from_intrinsics(CameraIntrinsics(324, 244, 183.0, 183.0, 162.0, 122.0, (0.0,) * 4)))
+    K = np.array([[183.0, 0, 162.0], [0, 183.0, 122.0], [0, 0, 1]])
+    mount = np.array([[0.0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]])  # body x forward → camera z
+
+    def cam_at(az: float, z: float = 1.0) -> np.ndarray:
+        pos = np.array([0.7 * np.cos(az), 0.7 * np.sin(az), z])
+        return pose_from_position_yaw(pos, az + np.pi) @ mount
+
+    rng = np.random.default_rng(0)
+    X = rng.uniform([-0.2, -0.2, -0.3], [0.2, 0.2, 0.3], (200, 3)) + [0, 0, 1.0]  # the tall object's size
+
+    def project(T: np.ndarray) -> np.ndarray:
+        pc = (X - T[:3, 3]) @ T[:3, :3]
+        uv = (K @ pc.T).T
+        return uv[:, :2] / uv[:, 2:] + 0.5 + rng.normal(scale=0.3, size=(len(X), 2))  # COLMAP's +0.5
+
+    T1, T2, T_far = cam_at(0.0), cam_at(0.08 / 0.7), cam_at(np.deg2rad(40))
+    m = np.column_stack([np.arange(len(X)), np.arange(len(X))])
+    xy1 = project(T1)
+    assert prior_epipolar_error_px(T1, T2, cam, cam, xy1, project(T2), m) < 0.5
+    T2_noisy = T2.copy()
+    T2_noisy[:3, 3] += [0.01, 0.0, 0.0]  # a 1 cm prior error stays well inside 8 px
+    assert prior_epipolar_error_px(T1, T2_noisy, cam, cam, xy1, project(T2), m) < 4.0
+    T_up = cam_at(0.02, 1.45)
+    assert prior_epipolar_error_px(T1, T_up, cam, cam, xy1, project(T_up), m) < 0.5
+    # the look-alike: keypoints of a lower-ring view 40° further round, checked against the priors of T1, T_up
+    assert prior_epipolar_error_px(T1, T_up, cam, cam, xy1, project(T_far), m) > 8.0

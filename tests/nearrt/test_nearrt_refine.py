@@ -95,3 +95,22 @@ def test_opencv_sift_uses_colmap_conventions() -> None:
     # a downscaled run (max size 162) gives coordinates in the full-resolution frame
     kp_small, _ = features.opencv_sift(img, 162, 500, 0.02)
     assert kp_small[:, 0].max() > 200 and kp_small[:, 0].max() <= 324 and kp_small[:, 1].max() <= 244
+
+
+def test_a_model_off_its_optitrack_priors_is_resolved_again_once_it_has_grown(tmp_path: Path) -> None:
+    """The broken-model rule after a backlog re-solve: a model that later deforms (cameras
+    12–15 cm off mm-accurate priors, seen on two rings) is re-solved once its registered images
+    grew by half; not before (no loop), and not for Loco priors, whose bias is ~0.1 m."""
+    lm = live.LiveModel(tmp_path / "work", tmp_path, SfmConfig())
+    lm.rec = _synthetic()  # 10 registered images
+    lm.id_of = {f"im{i}": i for i in range(30)}
+    lm.source_of = {n: "optitrack" for n in lm.id_of}
+    assert lm._broken(0.001) == "only 10 of 30 images registered"  # 0.33 < break_min_registered_ratio
+    lm._resolved_at, lm._resolved_reg = 30, 6  # a re-solve at 30 images gave 6 registered
+    assert lm._broken(0.001) is None  # the database has not grown: no registration re-solve loop
+    assert lm._broken(0.13) == "median camera-to-prior distance 0.13 m > 0.05 m"  # 10 >= 1.5 x 6
+    lm._resolved_reg = 8
+    assert lm._broken(0.13) is None  # 10 < 1.5 x 8: not again yet
+    lm._resolved_reg = 6
+    lm.source_of = {n: "loco" for n in lm.id_of}
+    assert lm._broken(0.13) is None and lm._broken(0.6) == "median camera-to-prior distance 0.60 m > 0.50 m"

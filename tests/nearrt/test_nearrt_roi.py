@@ -174,3 +174,14 @@ def test_roi_margin_follows_the_position_source(tmp_path: Path) -> None:
         widths[src] = x1 - x0
     # near face at 1 - 0.1 - margin: 2 * 100 * (0.1 + m) / (0.9 - m) = 26.9 px (1.5 cm) and 35.3 px (5 cm)
     assert 26 <= widths["optitrack"] <= 29 and 34 <= widths["loco"] <= 37
+
+
+def test_broken_model_threshold_follows_the_position_sources() -> None:
+    """A sound model sits ~1 mm from OptiTrack priors: 5 cm off is broken; Loco's 0.1 m-biased
+    priors keep the generic 0.5 m, and one Loco image among OptiTrack ones loosens it (the loosest wins)."""
+    cfg = SfmConfig()
+    assert cfg.break_max_prior_error_m == "auto"
+    assert cfg.break_prior_error_for({"optitrack"}) == pytest.approx(0.05)
+    assert cfg.break_prior_error_for({"optitrack", "loco"}) == pytest.approx(0.5)
+    assert cfg.break_prior_error_for({None}) == pytest.approx(0.5) and cfg.break_prior_error_for(set()) == pytest.approx(0.5)
+    assert SfmConfig(break_max_prior_error_m=0.2).break_prior_error_for({"optitrack"}) == pytest.approx(0.2)
