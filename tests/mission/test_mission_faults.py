@@ -23,6 +23,15 @@ def _journal(session: Path) -> list[dict]:
     return Session.open(session).read_journal().records
 
 
+LANDED_CAMERA_MIN_STD = 20.0
+"""Pixel std of a landed drone's first image is 32.6-32.9 in the printed scene (journal ``preflight_ok``);
+``mission.flight.camera_min_std`` (6) rejects a blind one."""
+
+
+def _transitions(events: list[dict], uav: int) -> list[str]:
+    return [e["to"] for e in events if e["event"] == "state" and e["uav"] == uav]
+
+
 def _final_state(events: list[dict], uav: int) -> str:
     return [e["to"] for e in events if e["event"] == "state" and e["uav"] == uav][-1]
 
@@ -69,6 +78,80 @@ def test_link_loss_of_one_uav_the_other_finishes(sessions: Path) -> None:
     # after the loss only UAV 0 gets plans: the planner took over UAV 1's regions
     later = [e for e in events if e["event"] == "coverage_decision" and e["t"] > t_lost and e["plans"]]
     assert all({p["uav"] for p in e["plans"]} == {0} for e in later)
+
+
+@pytest.mark.slow
+def test_crashed_uav_is_marked_and_the_other_finishes(sessions: Path) -> None:
+    # a motor of UAV 1 fails mid-mission: it falls, the lab's firmware supervisor reports it crashed and
+    # tumbled (supervisor.info over the real cflib log stream), the daemon marks it, UAV 0 goes on
+    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "120",
+                               "--faults", "motor_fail_at_s=16,uavs=1")
+    assert session is not None, out
+    events = _journal(session)
+    assert _final_state(events, 1) == "crashed"
+    fault = next(e for e in events if e["event"] == "fault" and e.get("uav") == 1 and e["kind"] == "crashed")
+    assert "crashed or tumbled" in fault["reason"]
+    lab = read_jsonl(session / "truth" / "events.jsonl").records  # what really happened, in the lab
+    fail = next(e for e in lab if e["event"] == "motor_failure")
+    crash = next(e for e in lab if e["event"] == "crash")
+    assert fail["uav"] == crash["uav"] == 1 and fail["flying"] and "floor" in crash["reason"]
+    assert 0 <= fault["t"] - crash["t"] < 1.0  # marked within a second of the impact (telemetry at 50 Hz)
+    assert _final_state(events, 0) == "landed"  # the other went on and landed
+    summary = [e for e in events if e["event"] == "summary"][-1]
+    # the mission completed with the UAV left: exit 0 as for a lost link; the crash is in the journal,
+    # the summary and the printed per-UAV lines
+    assert rc == 0 and summary["outcome"] in ("budget", "covered"), out
+    u1 = summary["uavs"][1]
+    assert u1["state"] == "crashed" and f"{u1['name']}: crashed" in out
+    frames, problems = Session.open(session).read_frames()
+    assert problems == []
+    t_crash = fault["t"]
+    assert not any(f.uav == 1 and f.t_capture > t_crash for f in frames)  # nothing stored from the wreck
+    assert any(f.uav == 0 and f.t_capture > t_crash for f in frames)  # UAV 0 kept scanning
+    later = [e for e in events if e["event"] == "coverage_decision" and e["t"] > t_crash and e["plans"]]
+    assert all({p["uav"] for p in e["plans"]} == {0} for e in later)
+    from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED
+
+    tel = [r for r in read_jsonl(session / "telemetry.jsonl").records if r["uav"] == 1]
+    assert tel[-1]["position_m"][2] < 0.1 and tel[-1]["supervisor"] & SUPERVISOR_IS_CRASHED  # on the floor, crashed
+
+
+@pytest.mark.slow
+def test_the_only_uav_crashing_ends_the_mission_early_with_exit_1(sessions: Path) -> None:
+    rc, out, session = run_fly(sessions, "--uavs", "1", "--max-images", "40", "--time-limit", "120",
+                               "--faults", "motor_fail_at_s=16")
+    assert rc == 1 and session is not None, out  # ended early: the session is complete up to the crash
+    events = _journal(session)
+    assert _final_state(events, 0) == "crashed"
+    summary = [e for e in events if e["event"] == "summary"][-1]
+    assert summary["outcome"] == "no_uav_left" and "crashed" in summary["reason"]
+    assert "mission ended early" in out and "crashed" in out.split("mission ended early", 1)[1].splitlines()[0]
+    frames, problems = Session.open(session).read_frames()
+    assert problems == [] and len(frames) >= 2  # what it took before the crash is kept
+
+
+@pytest.mark.slow
+def test_a_covered_camera_is_not_flown_and_the_other_flies(sessions: Path) -> None:
+    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "16", "--time-limit", "90",
+                               "--faults", "lens_covered_at_s=0,uavs=1")
+    assert session is not None, out
+    events = _journal(session)
+    grounded = [e for e in events if e["event"] == "state" and e["uav"] == 1 and e["to"] == "grounded"]
+    assert len(grounded) == 1 and _transitions(events, 1)[-1] == "grounded"
+    reason = grounded[0]["reason"]
+    assert reason.startswith("camera sees a nearly uniform image") and "\n" not in reason
+    std_blind = float(reason.split("pixel std ")[1].split(" ")[0])
+    assert std_blind < 3.0  # only the sensor noise (2 grey levels) over the light leaking round the cover
+    assert "takeoff" not in _transitions(events, 1)  # not flown
+    assert any(e["event"] == "fault" and e.get("uav") == 1 and e["kind"] == "grounded" for e in events)
+    # the other one: standing on its legs facing the object, its camera sees the room (before the drones
+    # got their resting height the landed camera sat in the floor plane: pixel std 2)
+    ok = [e for e in events if e["event"] == "preflight_ok"]
+    assert [e["uav"] for e in ok] == [0] and ok[0]["camera_std"] > LANDED_CAMERA_MIN_STD, ok
+    assert _final_state(events, 0) == "landed"
+    frames, problems = Session.open(session).read_frames()
+    assert problems == [] and {f.uav for f in frames} == {0} and len(frames) == 16
+    assert rc == 0 and f"{[e for e in events if e['event'] == 'summary'][-1]['uavs'][1]['name']}: grounded" in out, out
 
 
 @pytest.mark.slow
