@@ -557,6 +557,13 @@ class SfmPipeline:
                 rep.points_in_object, rep.object_points,
             )
             self.registered = set(rep.registered)
+            if rep.resolved_from_scratch:
+                # a re-solve registered images the owner will not try again: their frames are done
+                # (else a later merge would wait for them until merge_timeout_s)
+                for k in rep.registered:
+                    fut = self._reg_waiters.get(k)
+                    if fut is not None and not fut.done():
+                        fut.set_result(True)
             self.merges.append(m)
             rec = asdict(m)
             if self.rel_root is not None and out.resolve().is_relative_to(self.rel_root):
