@@ -60,6 +60,19 @@ def _both_scanning(sessions: Path) -> bool:
     return {e["uav"] for e in ev if e["event"] == "state" and e["to"] == "scan"} == {0, 1}
 
 
+def _assert_uav0_finished_alone(events: list[dict], rc: int, out: str, session: Path, t_fault: float) -> None:
+    """UAV 1 dropped out at ``t_fault``: UAV 0 went on scanning, got every later plan, and landed; exit 0."""
+    assert _final_state(events, 0) == "landed"  # the other went on and landed
+    summary = [e for e in events if e["event"] == "summary"][-1]
+    assert rc == 0 and summary["outcome"] in ("budget", "covered"), out
+    frames, problems = Session.open(session).read_frames()
+    assert problems == []
+    assert any(f.uav == 0 and f.t_capture > t_fault for f in frames)  # UAV 0 kept scanning
+    # after the fault only UAV 0 gets plans: the planner took over UAV 1's regions
+    later = [e for e in events if e["event"] == "coverage_decision" and e["t"] > t_fault and e["plans"]]
+    assert all({p["uav"] for p in e["plans"]} == {0} for e in later)
+
+
 @pytest.mark.slow
 def test_link_loss_of_one_uav_the_other_finishes(sessions: Path) -> None:
     rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "120",
@@ -68,16 +81,8 @@ def test_link_loss_of_one_uav_the_other_finishes(sessions: Path) -> None:
     events = _journal(session)
     assert _final_state(events, 1) == "lost"
     assert any(e["event"] == "fault" and e.get("uav") == 1 and e["kind"] == "lost" for e in events)
-    assert _final_state(events, 0) == "landed"  # the other went on and landed
-    summary = [e for e in events if e["event"] == "summary"][-1]
-    assert rc == 0 and summary["outcome"] in ("budget", "covered"), out
-    frames, problems = Session.open(session).read_frames()
-    assert problems == []
     t_lost = next(e["t"] for e in events if e["event"] == "state" and e["uav"] == 1 and e["to"] == "lost")
-    assert any(f.uav == 0 and f.t_capture > t_lost for f in frames)  # UAV 0 kept scanning after the loss
-    # after the loss only UAV 0 gets plans: the planner took over UAV 1's regions
-    later = [e for e in events if e["event"] == "coverage_decision" and e["t"] > t_lost and e["plans"]]
-    assert all({p["uav"] for p in e["plans"]} == {0} for e in later)
+    _assert_uav0_finished_alone(events, rc, out, session, t_lost)
 
 
 @pytest.mark.slow
@@ -96,20 +101,13 @@ def test_crashed_uav_is_marked_and_the_other_finishes(sessions: Path) -> None:
     crash = next(e for e in lab if e["event"] == "crash")
     assert fail["uav"] == crash["uav"] == 1 and fail["flying"] and "floor" in crash["reason"]
     assert 0 <= fault["t"] - crash["t"] < 1.0  # marked within a second of the impact (telemetry at 50 Hz)
-    assert _final_state(events, 0) == "landed"  # the other went on and landed
-    summary = [e for e in events if e["event"] == "summary"][-1]
     # the mission completed with the UAV left: exit 0 as for a lost link; the crash is in the journal,
     # the summary and the printed per-UAV lines
-    assert rc == 0 and summary["outcome"] in ("budget", "covered"), out
-    u1 = summary["uavs"][1]
+    _assert_uav0_finished_alone(events, rc, out, session, fault["t"])
+    u1 = [e for e in events if e["event"] == "summary"][-1]["uavs"][1]
     assert u1["state"] == "crashed" and f"{u1['name']}: crashed" in out
-    frames, problems = Session.open(session).read_frames()
-    assert problems == []
-    t_crash = fault["t"]
-    assert not any(f.uav == 1 and f.t_capture > t_crash for f in frames)  # nothing stored from the wreck
-    assert any(f.uav == 0 and f.t_capture > t_crash for f in frames)  # UAV 0 kept scanning
-    later = [e for e in events if e["event"] == "coverage_decision" and e["t"] > t_crash and e["plans"]]
-    assert all({p["uav"] for p in e["plans"]} == {0} for e in later)
+    frames, _ = Session.open(session).read_frames()
+    assert not any(f.uav == 1 and f.t_capture > fault["t"] for f in frames)  # nothing stored from the wreck
     from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED
 
     tel = [r for r in read_jsonl(session / "telemetry.jsonl").records if r["uav"] == 1]
