@@ -284,8 +284,9 @@ def match_image(job: MatchJob) -> MatchResult:
         matches = match_descriptors(d_o, d_new)
         if len(matches) < job.settings.min_inliers:
             continue
+        cam_o = camera_from_spec(other_cam)
         tvg = pycolmap.estimate_two_view_geometry(
-            camera_from_spec(other_cam), kp_o[:, :2].astype(np.float64), cam_new, kp_new[:, :2].astype(np.float64),
+            cam_o, kp_o[:, :2].astype(np.float64), cam_new, kp_new[:, :2].astype(np.float64),
             np.ascontiguousarray(matches, dtype=np.uint32), tvo,
         )
         if len(tvg.inlier_matches) < job.settings.min_inliers:
@@ -294,7 +295,7 @@ def match_image(job: MatchJob) -> MatchResult:
         if other_T is not None:
             err = prior_epipolar_error_px(
                 np.asarray(other_T, float).reshape(4, 4), np.asarray(job.prior_T, float).reshape(4, 4),
-                camera_from_spec(other_cam), cam_new, kp_o[:, :2], kp_new[:, :2], np.asarray(tvg.inlier_matches),
+                cam_o, cam_new, kp_o[:, :2], kp_new[:, :2], np.asarray(tvg.inlier_matches),
             )
             if err > job.settings.prior_max_epipolar_px:
                 rejected += 1
