@@ -174,6 +174,24 @@ class NerfModel(nn.Module):
         )
 
     @torch.no_grad()
+    def hits_occupied(self, o: Tensor, d: Tensor) -> Tensor:
+        """(R,) bool: the ray o, d (R, 3) crosses an occupied cell of the (inner) occupancy grid.
+
+        Every ray does when the model has no grid or the grid has not been estimated yet.
+        """
+        p = self.params
+        if self.occupancy is None or int(self.occupancy.n_updates) == 0:
+            return torch.ones(o.shape[0], dtype=torch.bool, device=o.device)
+        if p.occ_box is None:
+            cand, hit = self._initial_edges(o.shape[0], p.occ_candidates, o.device, False, None), None
+        else:
+            cand, hit = box_edges(o, d, p.occ_box, p.occ_candidates, p.near)
+        mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
+        x = o[:, None, :] + d[:, None, :] * mid[..., None]
+        occ = self.occupancy.query(x.reshape(-1, 3)).reshape(o.shape[0], -1).any(dim=-1)
+        return occ if hit is None else occ & hit
+
+    @torch.no_grad()
     def _add_outer_samples(self, o: Tensor, d: Tensor, t0: Tensor, t1: Tensor, valid: Tensor, train: bool,
                            gen, t_in: Tensor, t_out: Tensor, hit: Tensor | None) -> tuple[Tensor, Tensor, Tensor]:
         """Unbounded mode: merge occupied samples outside the object box into (R, K) t0, t1, valid.

@@ -85,6 +85,11 @@ class NerfParams:
     c2f_start_levels: float | None = None
     c2f_end_progress: float = 0.3
     average_init_density: float = 0.01
+    # share of each batch's rays drawn from the pixels whose ray crosses an occupied cell of the
+    # occupancy grid (the object's pixels, refreshed every ray_focus_every steps) instead of from
+    # all pixels; the rest stay uniform, so the background and empty space keep their gradients
+    ray_focus: float = 0.0
+    ray_focus_every: int = 256
     # evaluation and I/O
     eval_chunk: int = 1 << 15
     checkpoint_every_iters: int = 2000

@@ -111,6 +111,33 @@ def to_tensors(s: ImageSet, norm: SceneNormalization, device) -> ImageTensors:
     return ImageTensors(torch.from_numpy(s.images).to(device), rays, masks, s.intrinsics, s.file_paths)
 
 
+@torch.no_grad()
+def focus_pixels(model: NerfModel, data: ImageTensors, camera_opt, stride: int = 4,
+                 chunk: int = 1 << 15) -> torch.Tensor:
+    """Flat indices (M,) int32 (``(img * H + v) * W + u``) of the pixels whose ray crosses an
+    occupied cell of the model's occupancy grid: the object's pixels as the grid sees them now.
+
+    Traced on a grid of every ``stride``-th pixel (its centre) of every image, the low-resolution
+    mask grown by one cell, so a pixel counts when a ray within about ``stride`` pixels of it hits.
+    """
+    H, W = data.hw
+    dev = data.images.device
+    hs, ws = -(-H // stride), -(-W // stride)
+    vv, uu = torch.meshgrid(torch.arange(hs, device=dev), torch.arange(ws, device=dev), indexing="ij")
+    vv = (vv.reshape(-1) * stride + stride // 2).clamp_max(H - 1)
+    uu = (uu.reshape(-1) * stride + stride // 2).clamp_max(W - 1)
+    low = torch.zeros(data.n, hs * ws, dtype=torch.bool, device=dev)
+    per = max(chunk // (hs * ws), 1)
+    for i0 in range(0, data.n, per):
+        imgs = torch.arange(i0, min(i0 + per, data.n), device=dev)
+        img = imgs[:, None].expand(-1, hs * ws).reshape(-1)
+        o, d = data.rays.rays(img, vv.repeat(imgs.numel()), uu.repeat(imgs.numel()), camera_opt)
+        low[i0:i0 + imgs.numel()] = model.hits_occupied(o.detach(), d.detach()).reshape(imgs.numel(), -1)
+    low = torch.nn.functional.max_pool2d(low.reshape(data.n, 1, hs, ws).float(), 3, 1, 1)[:, 0] > 0
+    full = low.repeat_interleave(stride, 1).repeat_interleave(stride, 2)[:, :H, :W]
+    return full.reshape(-1).nonzero().squeeze(-1).to(torch.int32)
+
+
 def dataset_meta(s: ImageSet) -> dict:
     """The dataset's ``"n3dr"`` metadata block (interface 6), or {} when it has none."""
     return s.meta if isinstance(s.meta, dict) else {}
@@ -236,6 +263,7 @@ class Trainer:
         for name, params_ in self.model.param_groups().items():
             lr = p.camera_lr if name == "camera_opt" else p.lr
             self.optimizers[name] = make_adam(params_, lr, (p.adam_beta1, p.adam_beta2))
+        self.focus_idx: torch.Tensor | None = None  # ray_focus: the object's pixels (refreshed in training)
         self.step = 0
         self.n_rays = p.rays_per_batch  # rays of the next step (dynamic with target_samples_per_batch)
         self.elapsed_s = 0.0
@@ -323,10 +351,15 @@ class Trainer:
 
     # -- training -------------------------------------------------------------------
     def sample_batch(self, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Pixels (img, v, u) (n,) of the next batch: uniform, or ``ray_focus`` of them on the object."""
         H, W = self.data.hw
         img = torch.randint(0, self.data.n, (n,), generator=self.gen)
         v = torch.randint(0, H, (n,), generator=self.gen)
         u = torch.randint(0, W, (n,), generator=self.gen)
+        if self.focus_idx is not None and self.focus_idx.numel():
+            k = int(round(n * self.params.ray_focus))
+            flat = self.focus_idx[torch.randint(0, self.focus_idx.numel(), (k,), generator=self.gen)].long()
+            img[:k], v[:k], u[:k] = flat // (H * W), (flat // W) % H, flat % W
         return img.to(self.device), v.to(self.device), u.to(self.device)
 
     def train_step(self) -> dict[str, float]:
@@ -364,6 +397,8 @@ class Trainer:
         self.step += 1
         if self.model.occupancy is not None and self.step >= p.occ_warmup_iters and self.step % p.occ_update_every == 0:
             self.model.update_occupancy(self.dev_gen)
+            if p.ray_focus > 0 and (self.focus_idx is None or self.step % p.ray_focus_every < p.occ_update_every):
+                self.focus_idx = focus_pixels(self.model, self.data, cam_opt)
         if p.target_samples_per_batch:
             self.n_rays = next_batch_rays(self.n_rays, out.n_samples, p.target_samples_per_batch, p.max_rays_per_batch)
         mse = float(terms["rgb"].detach())
@@ -383,6 +418,9 @@ class Trainer:
         n_rays_total = 0
         steps_here = 0
         t_here = time.perf_counter()
+        # plain periodic lines when the console is not a terminal (a log file, CI, the demo's tee)
+        plain_every_s = 0.0 if self.console.is_terminal or self.cfg.preset == "test" else 30.0
+        last_line = t_here
         with Progress(
             TextColumn("[bold]nerf[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
             TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
@@ -404,6 +442,13 @@ class Trainer:
                     its = steps_here / max(time.perf_counter() - t_here, 1e-9)
                     bar.update(task, completed=min(self.progress(), 1.0) * 1000,
                                info=f"{its:.1f} it/s loss {stats['loss']:.4f} PSNR {psnr_ema:.2f}")
+                    now = time.perf_counter()
+                    if plain_every_s and now - last_line >= plain_every_s:  # logs: a bar does not redraw there
+                        last_line = now
+                        self.console.print(
+                            f"nerf: step {self.step}, {100 * min(self.progress(), 1.0):.0f} % "
+                            f"({self.elapsed_s / 60:.1f} of {p.max_minutes:g} min), {its:.1f} it/s, "
+                            f"loss {stats['loss']:.4f}, train PSNR {psnr_ema:.2f} dB", highlight=False)
         self.save_checkpoint()
         self.write_refined_poses()
         wall = max(time.perf_counter() - t_here, 1e-9)

@@ -9,7 +9,13 @@ from n3dr.evaluate.metrics import psnr
 from n3dr.nerf.config import NerfConfig
 from n3dr.nerf.data import load_dataset_dir
 from n3dr.nerf.export import render_image
-from n3dr.nerf.trainer import Trainer, TrainingDivergedError, latest_checkpoint, resolve_params
+from n3dr.nerf.trainer import (
+    Trainer,
+    TrainingDivergedError,
+    focus_pixels,
+    latest_checkpoint,
+    resolve_params,
+)
 
 
 @pytest.mark.slow
@@ -91,3 +97,48 @@ def test_dynamic_batch_follows_the_sample_target(sphere_dir, tmp_path):
     assert tr.n_rays > 64
     late = samples[-20:]
     assert 0.5 * target < sum(late) / len(late) < 1.5 * target, late
+
+
+def test_ray_focus_draws_the_batch_from_the_object_pixels(sphere_dir, tmp_path):
+    """``ray_focus``: the grid's silhouette is the object's pixels, and it holds most of each batch.
+
+    The grid is set by hand to a ball of radius 0.6 (the sphere's, in normalised units) so the
+    silhouette can be checked against the analytic one: the pixels whose ray passes within the
+    ball, grown by the cells' size (the mask is dilated by one cell).
+    """
+
+    splits = load_dataset_dir(sphere_dir)
+    cfg = NerfConfig(preset="test", camera_opt="off", threads=1, sampler="occupancy")
+    p = resolve_params(cfg).with_(max_iters=1, ray_focus=0.9, occ_box=1.0)
+    tr = Trainer(splits.train, cfg, tmp_path, params=p)
+    assert tr.focus_idx is None  # before the grid's first estimate every pixel is a candidate
+    grid = tr.model.occupancy
+    r = grid.res
+    c = (torch.arange(r, dtype=torch.float32) + 0.5) / r * 2.0 - 1.0
+    X, Y, Z = torch.meshgrid(c, c, c, indexing="ij")
+    grid.occupied.copy_((X**2 + Y**2 + Z**2).sqrt() <= 0.6)
+    grid.n_updates.fill_(1)
+    H, W = tr.data.hw
+    flat = torch.arange(tr.data.n * H * W)
+    o, d = tr.data.rays.rays(flat // (H * W), (flat // W) % H, flat % W, None)
+    t = -(o * d).sum(-1)
+    miss = (o + t[:, None] * d).norm(dim=-1)  # closest approach of each pixel's ray to the centre
+    cell = 2.0 / r
+    inner, outer = miss <= 0.6 - cell, miss <= 0.6 + 2.5 * cell
+    assert 0.1 < float(inner.float().mean()) < 0.6  # the ball is a part of each view, not all of it
+    for stride in (1, 4):
+        focus = torch.zeros(flat.numel(), dtype=torch.bool)
+        focus[focus_pixels(tr.model, tr.data, None, stride=stride).long()] = True
+        assert bool(focus[inner].all())  # every pixel of the ball is in the silhouette
+        if stride == 1:  # nothing farther out than the grid's resolution (plus the one-cell growth)
+            assert not bool(focus[~outer].any())
+        else:  # traced every 4th pixel and grown by one such cell: at most 4 px wider on each side
+            assert float(focus.float().mean()) < float(outer.float().mean()) + 0.35
+    tr.focus_idx = focus_pixels(tr.model, tr.data, None, stride=1)
+    focus = torch.zeros(flat.numel(), dtype=torch.bool)
+    focus[tr.focus_idx.long()] = True
+    img, v, u = tr.sample_batch(4000)
+    drawn = float(focus[(img * H + v) * W + u].float().mean())
+    # 90 % drawn from the silhouette, the other 10 % uniform (of which some land in it too)
+    share = float(focus.float().mean())
+    assert abs(drawn - (0.9 + 0.1 * share)) < 0.03, (drawn, share)
