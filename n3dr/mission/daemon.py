@@ -123,7 +123,7 @@ class MissionDaemon:
             session, n_uavs=n, camera=m.camera.intrinsics(), mount_pitch_down_rad=m.camera.mount_pitch_down_rad,
             source=m.positioning, image_budget=m.image_budget, queue_size=f.image_queue_size, spacing_rad=spacing,
             radius_m=float(self.orbit.radius_m), section_of=self.section_of, on_stored=self._on_stored,
-            capture_latency_s=m.camera.capture_latency_s,
+            capture_latency_s=m.camera.capture_latency_s, center_m=tuple(float(v) for v in self.geom.center_m),
         )
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)
@@ -135,6 +135,8 @@ class MissionDaemon:
         self.sfm: Any = None
         self.manager: Any = None
         self.merges: list[dict[str, Any]] = []
+        self.sfm_not_submitted = 0
+        """Stored images still waiting for SfM when the mission ended (live SfM behind the camera)."""
         self.decisions: list[dict[str, Any]] = []
         self.loop_latencies_s: list[float] = []
         self.last_decision: Any = None
@@ -340,6 +342,8 @@ class MissionDaemon:
             kw: dict[str, Any] = ({"prior_T_world_cam": fr.prior_T_world_cam, "prior_source": fr.prior_source}
                                   if extended else {})
             await self.sfm.submit(Frame(fr.key, fr.path, fr.uav, fr.section, fr.camera, fr.prior_m, **kw))
+            if fr.last_of_section:  # merge the section now, not when the pose feed sees the crossing later
+                self.sfm.note_last_image(fr.uav)
 
     async def _merges(self) -> None:
         from n3dr.planning.adapter import sfm_update
@@ -456,7 +460,7 @@ class MissionDaemon:
                     bg.append(tg.create_task(self.recorder.consume(i, self.pilots[i], poses), name=f"recorder-{i}"))
                     if self.mocap is not None:
                         bg.append(tg.create_task(self._mocap_forward(i), name=f"mocap-{i}"))
-                for coro, name in ((self._sfm_feed(), "sfm-feed"), (self._merges(), "merges"), (self._planner(), "planner"),
+                for coro, name in ((_warm_up(), "warm-up"), (self._sfm_feed(), "sfm-feed"), (self._merges(), "merges"), (self._planner(), "planner"),
                                    (self._watchdog(), "watchdog"), (self._status(), "status"),
                                    (self.recorder.report_loop(), "skip-report")):
                     bg.append(tg.create_task(coro, name=name))
@@ -478,8 +482,13 @@ class MissionDaemon:
             error = e
         finally:
             self.recorder.report_skips()
-            with contextlib.suppress(Exception):
+            self.sfm_not_submitted = self._stored.qsize()
+            try:
                 await asyncio.wait_for(self.sfm.close(), 30.0)
+            except Exception as e:  # noqa: BLE001 - a merge/registration still running: do not wait for it
+                self.session.journal_event("sfm_error", error=f"SfM close: {type(e).__name__}: {e}"[:160] +
+                                           "; its processes were killed (the images are on disk)")
+                self.sfm.terminate()
             await asyncio.gather(*(_quiet(lk.close()) for lk in self.links))
             self._telemetry.close()
             if self.mocap is not None:
@@ -521,6 +530,7 @@ class MissionDaemon:
             "images_stored": self.recorder.stored_total,
             "stream_problems": [dict(st.stats.problems) for st in self.streams],
             "merges": len(self.merges),
+            "sfm_not_submitted": self.sfm_not_submitted,
             "registered": self.merges[-1]["num_reg"] if self.merges else 0,
             "decisions": len(self.decisions),
             "loop_latency_p50_s": pct(0.5),
@@ -539,6 +549,18 @@ def _extent(points_m: Any, center_m: tuple[float, float, float], r_m: float) -> 
         return None
     lo, hi = np.percentile(p[:, :2], 2, axis=0), np.percentile(p[:, :2], 98, axis=0)
     return (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))
+
+
+async def _warm_up() -> None:
+    """Import what the first merge's hand-off needs (open3d reads the cloud: ~0.6 s, holding the GIL)
+    while the UAVs connect and take off, not on the first decision's latency path (0.8–1.0 s measured)."""
+    def load() -> None:
+        import open3d  # noqa: F401
+
+        import n3dr.planning.io  # noqa: F401
+
+    with contextlib.suppress(Exception):  # a failed import shows up where the module is used
+        await asyncio.to_thread(load)
 
 
 def _root_error(e: BaseException) -> BaseException:

@@ -83,3 +83,30 @@ def return_arc(position_m: tuple[float, float, float], center_m: tuple[float, fl
     n = max(1, int(math.ceil(abs(d) / step_rad)))
     return orbit_waypoints(center_m, radius_m, altitude_m, a0, d, abs(d) / n if n else step_rad) if abs(d) > 1e-3 else \
         orbit_waypoints(center_m, radius_m, altitude_m, a0, 0.0, step_rad)[:1]
+
+
+def next_capture_position(position_m: tuple[float, float, float], earlier_m: tuple[float, float, float],
+                          center_m: tuple[float, float, float], radius_m: float, spacing_rad: float, *,
+                          earlier_s: float | None = None, frame_interval_s: float | None = None,
+                          min_move_m: float = 0.005) -> tuple[float, float, float] | None:
+    """Where the capture rule (:func:`moved_enough`) stores the UAV's next image if it goes on along the
+    orbit the way it came from ``earlier_m`` (``earlier_s`` seconds ago): at its distance from the
+    centre and altitude, the azimuth advanced by the arc ``radius·spacing`` — or, when the camera's
+    frames (one every ``frame_interval_s``) come further apart along the orbit, by the whole number
+    of frame steps that first covers that arc. ``None`` when it hardly moved along the orbit since
+    ``earlier_m`` (less than ``min_move_m`` of arc: hovering, climbing to the next ring)."""
+    cx, cy = center_m[0], center_m[1]
+    rho = math.hypot(position_m[0] - cx, position_m[1] - cy)
+    if rho < 1e-6:
+        return None
+    a1 = math.atan2(position_m[1] - cy, position_m[0] - cx)
+    a0 = math.atan2(earlier_m[1] - cy, earlier_m[0] - cx)
+    d = math.atan2(math.sin(a1 - a0), math.cos(a1 - a0))
+    if abs(d) * rho < min_move_m:
+        return None
+    arc = radius_m * spacing_rad
+    if earlier_s and frame_interval_s:
+        step = abs(d) * rho * frame_interval_s / earlier_s  # orbit arc between two frames
+        arc = math.ceil(arc / step - 1e-9) * step
+    a = a1 + math.copysign(arc / rho, d)
+    return (cx + rho * math.cos(a), cy + rho * math.sin(a), position_m[2])

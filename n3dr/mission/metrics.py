@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -159,9 +160,54 @@ def flight_figures(session: Path) -> dict[str, Any]:
     }
 
 
+LOOP_PARTS = ("trigger_delay_s", "sfm_s", "queue_s", "images_s", "merge_s", "handoff_s", "decide_s", "setpoint_s")
+
+
+def loop_parts(session: Path) -> dict[str, Any]:
+    """The live loop latency of each coverage decision split into its parts (from the journal).
+
+    For the merge a decision was made on (same iteration): ``trigger_delay_s`` — last image of the
+    merge in → merge triggered; ``sfm_s`` — trigger → the merge's images extracted, matched and
+    registered, split (journals from #10's session 19 on) into ``queue_s`` — an earlier merge still
+    running — and ``images_s`` — this merge's images still in extraction/matching/registration;
+    ``merge_s`` — the owner's merge;
+    ``handoff_s`` — cloud out → the planner starts (reading the cloud, a planner still busy);
+    ``decide_s`` — the planner; ``setpoint_s`` — decision → the pilot's new waypoint (dynamic
+    policies; ``None`` when no plan was flown). Returns ``{"decisions": [...], "p95": {part: s},
+    "worst": the decision with the largest loop latency}``.
+    """
+    ev = read_jsonl(Path(session) / "journal.jsonl").records
+    merges = {e["iteration"]: e for e in ev if e["event"] == "sfm_update"}
+    rows = []
+    for k, e in enumerate(ev):
+        if e["event"] != "coverage_decision" or e.get("loop_latency_s") is None or e["iteration"] not in merges:
+            continue
+        m = {k: round(v, 3) if isinstance(v, float) else v for k, v in merges[e["iteration"]].items()}
+        trig = float(m.get("trigger_delay_s") or 0.0)
+        t_start = e["t"] - e["planning_s"]
+        wp = next((w for w in ev[k + 1:] if w["event"] == "waypoint" and w["t"] - e["t"] < 1.0), None)
+        rows.append({"iteration": e["iteration"], "trigger": m["trigger"], "loop_latency_s": e["loop_latency_s"],
+                     "trigger_delay_s": round(trig, 3), "sfm_s": round(m["latency_s"] - trig - m["merge_s"], 3),
+                     "queue_s": m.get("queue_s"), "images_s": m.get("images_s"), "refining": m.get("refining"),
+                     "merge_s": round(m["merge_s"], 3), "handoff_s": round(t_start - m["t"], 3),
+                     "decide_s": e["planning_s"], "setpoint_s": round(wp["t"] - e["t"], 3) if wp and e["plans"] else None})
+
+    def p95(v: list[float]) -> float | None:
+        v = sorted(v)
+        return round(v[min(len(v) - 1, int(math.ceil(0.95 * len(v))) - 1)], 3) if v else None
+
+    return {"decisions": rows, "p95": {p: p95([r[p] for r in rows if r[p] is not None]) for p in LOOP_PARTS},
+            "worst": max(rows, key=lambda r: r["loop_latency_s"]) if rows else None}
+
+
 def mission_report(session: Path) -> dict[str, Any]:
     """Everything above for one session."""
     out = flight_figures(session)
+    parts = loop_parts(session)
+    out["loop_parts_p95_s"] = parts["p95"]
+    out["loop_worst"] = parts["worst"]
+    out["merge_triggers"] = dict(Counter(e["trigger"] for e in read_jsonl(Path(session) / "journal.jsonl").records
+                                         if e["event"] == "sfm_update"))
     g = geometric_coverage(session)
     out["geometric_coverage"] = g["coverage"]
     out["completeness_1cm"] = completeness(session)

@@ -24,7 +24,7 @@ import numpy as np
 from n3dr.geometry import CameraIntrinsics, R_to_quat_xyzw, body_to_camera_mount, make_T, rpy_to_R
 from n3dr.link.aideck import CameraFrame, ImageStream
 from n3dr.link.hub import PoseHistory
-from n3dr.mission.geometry import moved_enough
+from n3dr.mission.geometry import moved_enough, next_capture_position
 from n3dr.mission.pilot import CAPTURING, Pilot, PilotState
 from n3dr.session import FramePose, Session
 
@@ -39,6 +39,8 @@ class CameraCounts:
     std_last: float | None = None
     """Pixel standard deviation of the last frame received (pre-flight: does the camera see something)."""
     t_last_frame_mono: float | None = None
+    frame_interval_s: float | None = None
+    """Running mean (EMA) of the time between two frames received (the capture prediction's frame step)."""
 
 
 @dataclass(frozen=True)
@@ -52,6 +54,8 @@ class StoredFrame:
     prior_T_world_cam: np.ndarray
     t_in_mono: float
     prior_source: str | None = None
+    last_of_section: bool = False
+    """The capture rule puts this UAV's next image beyond its section's boundary: the section's last image."""
 
 
 class FrameRecorder:
@@ -60,8 +64,14 @@ class FrameRecorder:
     def __init__(self, session: Session, *, n_uavs: int, camera: CameraIntrinsics, mount_pitch_down_rad: float,
                  source: str, image_budget: int, queue_size: int, spacing_rad: float, radius_m: float,
                  section_of: Callable[[tuple[float, float, float]], int],
-                 on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0) -> None:
+                 on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0,
+                 center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25) -> None:
         self.session = session
+        self.center_m = center_m
+        """Orbit centre of the sections: with it a scan image is flagged ``last_of_section`` when the
+        UAV's next capture (:func:`next_capture_position`, its motion over ``motion_window_s``) lies in
+        another section."""
+        self.motion_window_s = motion_window_s
         self.capture_latency_s = capture_latency_s
         """Exposure-to-header delay of the camera link: a frame's pose is the UAV's at header arrival minus this."""
         self.camera = camera
@@ -96,6 +106,9 @@ class FrameRecorder:
             if self.stopping:  # the mission is over: frames still arriving are not counted
                 return
             c.received += 1
+            if c.t_last_frame_mono is not None and 0.0 < frame.t_complete_mono - c.t_last_frame_mono < 2.0:
+                dt = frame.t_complete_mono - c.t_last_frame_mono
+                c.frame_interval_s = dt if c.frame_interval_s is None else 0.8 * c.frame_interval_s + 0.2 * dt
             c.t_last_frame_mono = frame.t_complete_mono
             c.std_last = float(np.asarray(frame.image, dtype=np.float32)[::4, ::4].std())
             try:
@@ -155,6 +168,9 @@ class FrameRecorder:
                                  "capture_latency_s": self.capture_latency_s}
         if forced:
             extra["bootstrap"] = req[1]  # type: ignore[index]
+        last = not forced and pilot.state == PilotState.SCAN and self._last_of_section(uav, pos, section, t_exposure_mono, history)
+        if last:
+            extra["last_of_section"] = True
         try:
             rec = await asyncio.to_thread(self.session.add_frame, uav=uav, image=frame.image,
                                           t_capture=frame.t_wall - self.capture_latency_s,
@@ -174,8 +190,20 @@ class FrameRecorder:
             self.budget_reached.set()
         T = make_T(R, np.asarray(pos, float)) @ self.T_body_cam
         self.on_stored(StoredFrame(uav, rec.file, str(self.session.resolve(rec.file)), section, self.camera,
-                                   tuple(float(v) for v in pos), T, frame.t_header_mono, self.source))  # type: ignore[arg-type]
+                                   tuple(float(v) for v in pos), T, frame.t_header_mono, self.source, last))  # type: ignore[arg-type]
         return None
+
+    def _last_of_section(self, uav: int, pos: tuple[float, float, float], section: int, t_exposure_mono: float,
+                         history: PoseHistory) -> bool:
+        """True when the UAV's next capture, if it goes on as it moved, lies in another section."""
+        if self.center_m is None:
+            return False
+        earlier = history.at(t_exposure_mono - self.motion_window_s)
+        if earlier is None:
+            return False
+        nxt = next_capture_position(pos, earlier[0], self.center_m, self.radius_m, self.spacing_rad,
+                                    earlier_s=self.motion_window_s, frame_interval_s=self.counts[uav].frame_interval_s)
+        return nxt is not None and self.section_of(nxt) != section
 
     def report_skips(self) -> None:
         """Journal the skip counts since the last report (``frames_skipped``, one event per UAV with news)."""

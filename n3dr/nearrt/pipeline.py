@@ -116,6 +116,12 @@ class MergeOutcome:
     """Points of the model inside the object's box (-1: the pipeline has no ``object_box_m``)."""
     object_points: int = -1
     """Points in the merge's ``points.ply``: the object's tracks when the images had ROIs."""
+    queue_s: float = 0.0
+    """Part of ``latency_s`` from the trigger until this merge started (an earlier merge still running)."""
+    images_s: float = 0.0
+    """Part of ``latency_s`` from this merge's start until its images were extracted, matched and registered."""
+    refining: bool = False
+    """A global BA of a snapshot (refiner process) was running when the merge started."""
 
 
 @dataclass
@@ -254,6 +260,13 @@ class SfmPipeline:
         await asyncio.to_thread(self.owner.close)
         await asyncio.to_thread(self.refiner.close)
 
+    def terminate(self) -> None:
+        """Kill every SfM process now (after :meth:`close` took too long: a long merge or
+        registration still running); the threads waiting in :meth:`close` then return."""
+        self._closed = True
+        for pool in (self.workers, self.owner, self.refiner):
+            pool.terminate()
+
     # -- public API
     async def submit(self, frame: Frame) -> None:
         """Hand over one frame (returns once it is queued; waits while the pipeline is full)."""
@@ -289,6 +302,14 @@ class SfmPipeline:
         trigger's time; default now)."""
         if not self._closed and self.trigger.on_section(uav, section) == "section":
             self._schedule_merge("section", t_mono)
+
+    def note_last_image(self, uav: int, t_mono: float | None = None) -> None:
+        """The frame of ``uav`` submitted last is the last of its section (the recorder knows at store
+        time that its next capture lies beyond the section boundary, #10): merge now (trigger
+        ``last_image``) instead of when :meth:`note_section` later sees the crossing. ``t_mono``: the
+        trigger's time (default now)."""
+        if not self._closed and self.trigger.on_last_image(uav) == "section":
+            self._schedule_merge("last_image", t_mono)
 
     async def next_merge(self, timeout_s: float | None = None) -> MergeOutcome:
         """Wait for the next merge (in order)."""
@@ -541,10 +562,12 @@ class SfmPipeline:
     async def _merge(self, trigger: str, batch: list[_Pending], t_trigger: float) -> MergeOutcome | None:
         t_last_in = max(p.t_in for p in batch)
         async with self._merge_lock:
+            t_start, refining = time.monotonic(), self._refine_task is not None
             try:
                 await asyncio.wait_for(asyncio.gather(*(p.done for p in batch)), self.cfg.merge_timeout_s)
             except TimeoutError:
                 raise SfmError(f"merge waited more than {self.cfg.merge_timeout_s} s for its images") from None
+            t_images = time.monotonic()
             it = self._iteration
             self._iteration += 1
             out = self.merges_dir / f"{it:04d}"
@@ -554,7 +577,8 @@ class SfmPipeline:
                 it, str(out), trigger, len(batch), rep.num_images, rep.num_reg, rep.num_points,
                 rep.mean_reproj_error_px, latency, rep.elapsed_s, rep.aligned, rep.prior_error_median_m,
                 rep.resolved_from_scratch, rep.reason, max(0.0, t_trigger - t_last_in),
-                rep.points_in_object, rep.object_points,
+                rep.points_in_object, rep.object_points, max(0.0, t_start - max(t_trigger, t_last_in)),
+                t_images - t_start, refining,
             )
             self.registered = set(rep.registered)
             if rep.resolved_from_scratch:

@@ -14,6 +14,7 @@ import numpy or pycolmap at module level: the initializers first pin every threa
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import functools
 import logging
 import multiprocessing
@@ -53,6 +54,22 @@ def _exit_with_parent() -> None:
                 os._exit(0)
 
     threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
+def set_process_name(name: str) -> None:
+    """Name this process for ``ps``/``top``/psutil (Linux ``PR_SET_NAME``, at most 15 bytes; no-op elsewhere)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _named_init(name: str, initializer: Callable[..., None], initargs: tuple[Any, ...]) -> None:
+    """Initializer of every pool process: its pool's name (memory per role in scripts/bench_mission.py), then the pool's own."""
+    set_process_name(name)
+    initializer(*initargs)
 
 
 def worker_init() -> None:
@@ -112,14 +129,17 @@ class ProcessPool:
         self.restarts = 0
         self._executor: ProcessPoolExecutor | None = None
         self._generation = 0
+        self._terminated = False
 
     def _ensure(self) -> tuple[ProcessPoolExecutor, int]:
+        if self._terminated:
+            raise WorkerCrashed(f"{self.name}: terminated")
         if self._executor is None:
             self._executor = ProcessPoolExecutor(
                 max_workers=self.n_workers,
                 mp_context=multiprocessing.get_context("spawn"),
-                initializer=self.initializer,
-                initargs=self.initargs,
+                initializer=_named_init,
+                initargs=(self.name, self.initializer, self.initargs),
             )
         return self._executor, self._generation
 
@@ -147,6 +167,8 @@ class ProcessPool:
             try:
                 return await loop.run_in_executor(ex, functools.partial(fn, *args))
             except BrokenProcessPool:
+                if self._terminated:
+                    raise WorkerCrashed(f"{self.name}: terminated") from None
                 attempt += 1
                 self._restart(gen)
                 if attempt > self.retries:
@@ -163,6 +185,18 @@ class ProcessPool:
         ex = self._executor
         procs = getattr(ex, "_processes", None) or {}
         return [p.pid for p in procs.values() if p.is_alive()]
+
+    def terminate(self) -> None:
+        """Kill the pool's processes now, losing any job still running (a close that must not wait
+        for a long merge: the images are on disk and ``n3dr sfm --session`` can redo them)."""
+        self._terminated = True
+        ex, self._executor = self._executor, None
+        if ex is None:
+            return
+        for p in list((getattr(ex, "_processes", None) or {}).values()):
+            with contextlib.suppress(OSError, ValueError, AttributeError):
+                p.kill()
+        ex.shutdown(wait=False, cancel_futures=True)
 
     def close(self) -> None:
         if self._executor is not None:

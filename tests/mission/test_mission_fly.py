@@ -22,6 +22,27 @@ def _transitions(events: list[dict], uav: int) -> list[str]:
     return [e["to"] for e in events if e["event"] == "state" and e["uav"] == uav]
 
 
+def _check_last_image_triggers(session: Path, events: list[dict], *, min_right: float, min_flagged: float) -> None:
+    """The recorder flags a scan image as its section's last when the UAV's next capture lies beyond the
+    boundary, and that image triggers the section's merge (``last_image``) at once — not when the pose
+    feed later sees the crossing (``section``, the fallback: reversals, a new plan)."""
+    merges = [e for e in events if e["event"] == "sfm_update" and e["trigger"] == "last_image"]
+    assert merges, [e["trigger"] for e in events if e["event"] == "sfm_update"]
+    # triggered when the image is submitted: before, the pose feed saw the crossing one capture interval
+    # later (0.2-0.8 s measured, the largest part of the loop latency)
+    assert all(e["trigger_delay_s"] < 0.05 for e in merges), [round(e["trigger_delay_s"], 3) for e in merges]
+    scan: dict[int, list[dict]] = {}
+    for f in read_jsonl(session / "frames.jsonl").records:
+        if f.get("state") == "scan":
+            scan.setdefault(f["uav"], []).append(f)
+    pairs = [(a, b) for fs in scan.values() for a, b in zip(fs[:-1], fs[1:], strict=True)]
+    flagged = [b["section"] != a["section"] for a, b in pairs if a.get("last_of_section")]
+    changes = [bool(a.get("last_of_section")) for a, b in pairs if b["section"] != a["section"]]
+    print(f"last_of_section: {sum(flagged)}/{len(flagged)} right, {sum(changes)}/{len(changes)} section changes flagged")
+    assert flagged and sum(flagged) >= min_right * len(flagged), (sum(flagged), len(flagged))
+    assert sum(changes) >= min_flagged * len(changes), (sum(changes), len(changes))
+
+
 def test_bad_set_exits_2_without_a_session(sessions: Path) -> None:
     p = subprocess.run([sys.executable, "-m", "n3dr", "fly", "--sim", "--sessions", str(sessions), "--set", "mission.regions=-3"],
                        capture_output=True, text=True, timeout=60, env=env(), cwd=REPO)
@@ -94,8 +115,10 @@ def test_static_two_uav_mission_poses_match_truth(sessions: Path) -> None:
     # UAV 1 flies Δz = 10 cm above UAV 0 (the paper's altitude offset)
     z = {k: np.median([f.pose.position_m[2] for f in frames if f.uav == k]) for k in (0, 1)}
     assert z[1] - z[0] == pytest.approx(0.10, abs=0.02)
-    # the near-RT SfM ran on the journaled images and the coverage manager recorded its scores
+    # the near-RT SfM ran on the journaled images and the coverage manager recorded its scores; on the
+    # regular orbit the recorder's last-of-section flag is nearly always right (38/39 measured at 64 images)
     assert any(e["event"] == "sfm_update" for e in events)
+    _check_last_image_triggers(session, events, min_right=0.8, min_flagged=0.8)
     assert (session / "coverage.jsonl").exists()
     orbit = json.loads((session / "orbit.json").read_text())
     r = [np.hypot(*np.subtract(f.pose.position_m[:2], orbit["center_m"][:2])) for f in frames if f.extra.get("state") == "scan"]
@@ -129,4 +152,5 @@ def test_dynamic_two_uav_mission_terminates_by_coverage_before_its_budget(sessio
             assert abs(np.arctan2(-y, -x) - p["yaw_rad"]) % (2 * np.pi) < 0.05 or abs(abs(np.arctan2(-y, -x) - p["yaw_rad"]) - 2 * np.pi) < 0.05
     for k in (0, 1):
         assert _transitions(events, k)[-1] == "landed"
-    assert any(e["event"] == "sfm_update" and e["trigger"] == "section" for e in events)  # pose-feed section triggers
+    assert any(e["event"] == "sfm_update" and e["trigger"] in ("section", "last_image") for e in events)
+    _check_last_image_triggers(session, events, min_right=0.5, min_flagged=0.5)

@@ -10,6 +10,7 @@ from n3dr.mission.geometry import (
     bootstrap_points,
     clamp_to_fence,
     moved_enough,
+    next_capture_position,
     orbit_waypoints,
     section_of,
     start_azimuth,
@@ -60,3 +61,32 @@ def test_bootstrap_points_offset_sideways_facing_the_centre() -> None:
     assert a == pytest.approx(0.0) and b == pytest.approx(math.atan2(-y1, 0.7))
     assert start_azimuth((1.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0) == pytest.approx(0.0)
     assert start_azimuth((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1) == pytest.approx(math.pi)
+
+
+def test_next_capture_position_goes_on_along_the_orbit() -> None:
+    c, r, sp = (0.0, 0.0, 0.5), 1.0, math.radians(6)
+    here = (math.cos(math.radians(40)), math.sin(math.radians(40)), 1.2)
+    before = (math.cos(math.radians(39)), math.sin(math.radians(39)), 1.2)  # counter-clockwise
+    nxt = next_capture_position(here, before, c, r, sp)
+    assert nxt is not None
+    assert math.degrees(math.atan2(nxt[1], nxt[0])) == pytest.approx(46.0)
+    assert math.hypot(nxt[0], nxt[1]) == pytest.approx(1.0) and nxt[2] == 1.2
+    assert math.dist(nxt, here) == pytest.approx(r * sp, rel=0.01)  # the capture rule's distance (chord ~ arc)
+    back = next_capture_position(before, here, c, r, sp)  # clockwise
+    assert back is not None and math.degrees(math.atan2(back[1], back[0])) == pytest.approx(33.0)
+    # 15-degree sections: from 40 degrees counter-clockwise the next image (46) is in the next section
+    assert section_of(here, c, 24) == 2 and section_of(nxt, c, 24) == 3
+    # closer in (0.5 m) the same arc is twice the angle
+    half = next_capture_position(tuple(0.5 * v for v in here[:2]) + (1.2,), tuple(0.5 * v for v in before[:2]) + (1.2,), c, r, sp)
+    assert half is not None and math.degrees(math.atan2(half[1], half[0])) == pytest.approx(52.0)
+    # fast along the orbit: 1 degree in 0.05 s and a frame every 0.2 s = 4 degrees per frame, so the
+    # first frame 6 degrees on is two frames (8 degrees) on
+    fast = next_capture_position(here, before, c, r, sp, earlier_s=0.05, frame_interval_s=0.2)
+    assert fast is not None and math.degrees(math.atan2(fast[1], fast[0])) == pytest.approx(48.0)
+    faster = next_capture_position(here, before, c, r, sp, earlier_s=0.02, frame_interval_s=0.2)  # 10 degrees per frame
+    assert faster is not None and math.degrees(math.atan2(faster[1], faster[0])) == pytest.approx(50.0)
+    slow = next_capture_position(here, before, c, r, sp, earlier_s=1.0, frame_interval_s=0.2)  # 0.2 degrees per frame
+    assert slow is not None and math.degrees(math.atan2(slow[1], slow[0])) == pytest.approx(46.0)
+    # hovering (1 mm of arc) or climbing in place: no prediction
+    assert next_capture_position(here, (here[0] - 0.0007, here[1] + 0.0007, 1.2), c, r, sp) is None
+    assert next_capture_position(here, (here[0], here[1], 0.8), c, r, sp) is None

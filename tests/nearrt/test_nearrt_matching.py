@@ -52,6 +52,24 @@ def test_section_trigger_fires_on_change_with_enough_images() -> None:
     assert t.pending == 1
 
 
+def test_last_image_trigger_merges_now_and_leaves_the_crossing_as_fallback() -> None:
+    t = MergeTrigger(idle_merge_s=5.0, min_images=3)
+    assert t.on_last_image(0) is None  # UAV 0 never seen
+    for k in range(2):
+        t.on_frame(0, 4, 0.1 * k)
+        t.count()
+    assert t.on_last_image(0) is None  # 2 pending < min_images: no merge, the crossing decides
+    assert t.on_section(0, 5) is None  # (still 2 pending)
+    t.on_frame(0, 5, 0.3)
+    t.count()
+    assert t.on_last_image(0) == "section"  # 3 pending: this image closes section 5
+    t.merged()
+    assert t.on_section(0, 6) is None  # the crossing seen later is no second merge (nothing pending)
+    t.on_frame(0, 6, 0.5)
+    t.count()
+    assert t.pending == 1
+
+
 def test_idle_trigger() -> None:
     t = MergeTrigger(idle_merge_s=2.0)
     assert not t.idle_due(100.0)  # nothing received

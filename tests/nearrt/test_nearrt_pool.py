@@ -49,3 +49,27 @@ async def test_a_job_that_always_kills_its_worker_fails_typed() -> None:
         assert await pool.run(_sleep_then_pid, 0.0) > 0  # and the pool still works after
     finally:
         pool.close()
+
+
+async def test_terminate_does_not_wait_for_a_running_job_and_names_the_processes() -> None:
+    import psutil
+
+    pool = ProcessPool(1, name="sfm-test")
+    await pool.run(_sleep_then_pid, 0.0)
+    (pid,) = pool.pids()
+    assert psutil.Process(pid).name() == "sfm-test"  # the pool's name: memory per role in bench_mission
+    job = asyncio.ensure_future(pool.run(_sleep_then_pid, 60.0))
+    await asyncio.sleep(0.3)
+    closing = asyncio.ensure_future(asyncio.to_thread(pool.close))  # waits for the 60 s job
+    await asyncio.sleep(0.5)
+    assert not closing.done()
+    t0 = time.monotonic()
+    pool.terminate()
+    with pytest.raises(WorkerCrashed, match="terminated"):  # typed, not resubmitted to a fresh pool
+        await asyncio.wait_for(job, 10)
+    await asyncio.wait_for(closing, 10)  # the thread in close() returns too
+    assert time.monotonic() - t0 < 5.0
+    assert pool.restarts == 0
+    assert not psutil.pid_exists(pid) or psutil.Process(pid).status() == psutil.STATUS_ZOMBIE
+    with pytest.raises(WorkerCrashed):
+        await pool.run(_sleep_then_pid, 0.0)
