@@ -144,6 +144,9 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     # levels were still being unlocked
     target_samples_per_batch=16384,  # instant-NGP's dynamic batch: ~7-12 k rays per step once carved
     lr_final=3e-3,  # was 1e-4 over the run
+    # third pass (docs/nerf.md, "Where the rays go"): ~85 % of uniformly drawn rays missed the
+    # object; 90 % of each batch now comes from the occupancy grid's silhouette
+    ray_focus=0.9,
 )
 
 TEST = NerfParams(
