@@ -72,6 +72,7 @@ def fly(workdir: Path, args: list[str], timeout_s: float, sample_memory: bool = 
     cmd = [sys.executable, "-m", "n3dr", "fly", "--sim", "--no-tui", "--sessions", str(workdir), *args]
     t0 = time.monotonic()
     env = {**os.environ, "PYTHONPATH": str(tree)}
+    busy0, ours0 = _busy_s(), _ours_s()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=tree, env=env)
     lines: list[str] = []
     th = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
@@ -88,7 +89,29 @@ def fly(workdir: Path, args: list[str], timeout_s: float, sample_memory: bool = 
     proc.wait()
     th.join(5)
     sess = [ln for ln in lines if ln.startswith("session: ")]
-    return proc.returncode, Path(sess[-1].split(": ", 1)[1].strip()) if sess else None, mem, time.monotonic() - t0
+    wall = time.monotonic() - t0
+    global LAST_OTHER_CORES
+    LAST_OTHER_CORES = round(max(0.0, (_busy_s() - busy0) - (_ours_s() - ours0)) / wall, 2)
+    return proc.returncode, Path(sess[-1].split(": ", 1)[1].strip()) if sess else None, mem, wall
+
+
+LAST_OTHER_CORES = 0.0
+"""CPU cores kept busy by processes outside this benchmark during its last run (the machine's 2 cores are
+shared: a figure measured beside another engineer's job is labelled by this)."""
+
+
+def _busy_s() -> float:
+    import psutil
+
+    t = psutil.cpu_times()
+    return t.user + t.nice + t.system + getattr(t, "irq", 0.0) + getattr(t, "softirq", 0.0)
+
+
+def _ours_s() -> float:
+    import resource
+
+    c, me = resource.getrusage(resource.RUSAGE_CHILDREN), resource.getrusage(resource.RUSAGE_SELF)
+    return c.ru_utime + c.ru_stime + me.ru_utime + me.ru_stime
 
 
 def _slope(x: list[float], y: list[float]) -> float | None:
@@ -215,7 +238,7 @@ def main() -> int:
         for label, tree in trees:
             rc, session, _, wall = fly(work, args, a.time_limit + 120, tree=tree)
             row = {"scene": scene, "seed": seed, "budget": budget, "policy": pol, "positioning": pos, "exit_code": rc,
-                   "wall_s": round(wall, 1), "session": str(session) if session else None}
+                   "wall_s": round(wall, 1), "other_cpu_cores": LAST_OTHER_CORES, "session": str(session) if session else None}
             if a.baseline_tree:
                 row["tree"] = label
             if session is not None:
@@ -231,6 +254,7 @@ def main() -> int:
         # 30 s for SfM to close (then kills its processes): give it that and the landing before killing it
         rc, session, mem, wall = fly(work, args, a.ingest_s + 300, sample_memory=True)
         ingest = ingest_report(session, mem, a.ingest_s, rc, wall)
+        ingest["other_cpu_cores"] = LAST_OTHER_CORES
         print(json.dumps({k: v for k, v in ingest.items() if k not in ("rss", "model")}), flush=True)
     goals = []
     for r in rows:

@@ -119,6 +119,9 @@ class MissionDaemon:
             spacing = math.radians(f.capture_spacing_deg)
             self.strategy = DynamicScan(self.geom, self.settings.limits, self._centroid(), n, journal=session)
         self.spacing_rad = spacing
+        self._last_image_min = -(-config.sfm.min_merge_images // n)
+        """Images pending for a UAV's closed section to merge: ``sfm.min_merge_images`` counts every UAV's
+        images at a joint crossing (the static orbit), one UAV's section holds about 1/n of them."""
         self.recorder = FrameRecorder(
             session, n_uavs=n, camera=m.camera.intrinsics(), mount_pitch_down_rad=m.camera.mount_pitch_down_rad,
             source=m.positioning, image_budget=m.image_budget, queue_size=f.image_queue_size, spacing_rad=spacing,
@@ -343,7 +346,7 @@ class MissionDaemon:
                                   if extended else {})
             await self.sfm.submit(Frame(fr.key, fr.path, fr.uav, fr.section, fr.camera, fr.prior_m, **kw))
             if fr.last_of_section:  # merge the section now, not when the pose feed sees the crossing later
-                self.sfm.note_last_image(fr.uav)
+                self.sfm.note_last_image(fr.uav, min_images=self._last_image_min)
 
     async def _merges(self) -> None:
         from n3dr.planning.adapter import sfm_update

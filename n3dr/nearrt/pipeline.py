@@ -303,12 +303,13 @@ class SfmPipeline:
         if not self._closed and self.trigger.on_section(uav, section) == "section":
             self._schedule_merge("section", t_mono)
 
-    def note_last_image(self, uav: int, t_mono: float | None = None) -> None:
+    def note_last_image(self, uav: int, t_mono: float | None = None, *, min_images: int | None = None) -> None:
         """The frame of ``uav`` submitted last is the last of its section (the recorder knows at store
         time that its next capture lies beyond the section boundary, #10): merge now (trigger
-        ``last_image``) instead of when :meth:`note_section` later sees the crossing. ``t_mono``: the
-        trigger's time (default now)."""
-        if not self._closed and self.trigger.on_last_image(uav) == "section":
+        ``last_image``) instead of when :meth:`note_section` later sees the crossing, if at least
+        ``min_images`` (default ``sfm.min_merge_images``) are pending. ``t_mono``: the trigger's time
+        (default now)."""
+        if not self._closed and self.trigger.on_last_image(uav, min_images) == "section":
             self._schedule_merge("last_image", t_mono)
 
     async def next_merge(self, timeout_s: float | None = None) -> MergeOutcome:

@@ -44,12 +44,14 @@ class MergeTrigger:
         self._section_of[uav] = section
         return reason
 
-    def on_last_image(self, uav: int) -> str | None:
+    def on_last_image(self, uav: int, min_images: int | None = None) -> str | None:
         """The UAV's frame just counted is its last in its section (its capture rule puts the next
-        one beyond the section boundary): ``"section"`` when a merge is due, now instead of when its
-        position or next frame shows the crossing. The UAV's section is not changed, so if no merge
-        was due the crossing still triggers one later (the fallback)."""
-        return "section" if uav in self._section_of and self.pending >= max(self.min_images, 1) else None
+        one beyond the section boundary): ``"section"`` when a merge is due — at least ``min_images``
+        pending (default :attr:`min_images`) — now instead of when its position or next frame shows
+        the crossing. The UAV's section is not changed, so if no merge was due the crossing still
+        triggers one later (the fallback)."""
+        need = self.min_images if min_images is None else min_images
+        return "section" if uav in self._section_of and self.pending >= max(need, 1) else None
 
     def count(self) -> None:
         """Count the frame just seen (after a possible merge was scheduled)."""

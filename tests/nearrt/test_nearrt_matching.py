@@ -68,6 +68,7 @@ def test_last_image_trigger_merges_now_and_leaves_the_crossing_as_fallback() -> 
     t.on_frame(0, 6, 0.5)
     t.count()
     assert t.pending == 1
+    assert t.on_last_image(0) is None and t.on_last_image(0, min_images=1) == "section"  # one UAV's own threshold
 
 
 def test_idle_trigger() -> None:
