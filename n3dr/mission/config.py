@@ -16,6 +16,10 @@ class FlightConfig(Section):
         6.0, gt=0.1, le=90.0,
         description="Dynamic policies: an image is stored when its UAV moved at least this orbit arc (radius x angle) or turned this much since its last stored image.",
     )
+    capture_in_covered_regions: bool = Field(
+        False,
+        description="Dynamic policies: also store images where the latest coverage decision already has the region covered (S_k >= tau_k), e.g. flying through it to the next region; off: those frames are skipped (counted as covered_region), the budget goes to regions still uncovered.",
+    )
     static_capture_spacing_deg: float | Literal["auto"] = Field(
         "auto",
         description="Static orbit: arc between stored images, or auto: the UAVs' whole orbit (rings x 360 degrees each) spread evenly over the image budget.",

@@ -127,7 +127,10 @@ class MissionDaemon:
             source=m.positioning, image_budget=m.image_budget, queue_size=f.image_queue_size, spacing_rad=spacing,
             radius_m=float(self.orbit.radius_m), section_of=self.section_of, on_stored=self._on_stored,
             capture_latency_s=m.camera.capture_latency_s, center_m=tuple(float(v) for v in self.geom.center_m),
+            covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
         )
+        self.covered_regions: frozenset[int] = frozenset()
+        """Regions the latest coverage decision has covered (S_k ≥ τ_k; none for the gain policy)."""
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)
         self.outcome: str | None = None
@@ -170,6 +173,15 @@ class MissionDaemon:
 
     def region_of(self, position_m: tuple[float, float, float]) -> int:
         return section_of(position_m, self.geom.center_m, self.geom.regions, self.geom.offset_rad)
+
+    def _in_covered_region(self, position_m: tuple[float, float, float]) -> bool:
+        """Skip a scan frame here (``mission.flight.capture_in_covered_regions`` off): its region is covered
+        — unless no UAV stored an image for 3 s (every UAV waiting in a covered region: without new
+        images no merge, so no new plan, would come)."""
+        if not self.covered_regions or self.region_of(position_m) not in self.covered_regions:
+            return False
+        last = max((c.last_stored_mono or 0.0) for c in self.recorder.counts)
+        return time.monotonic() - last < 3.0
 
     def event(self, text: str) -> None:
         """A line for the dashboard's event log (the journal has the full record)."""
@@ -398,6 +410,7 @@ class MissionDaemon:
                        ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" for p in d.plans)))
             if self.policy == "static":
                 continue  # the static orbit flies on; the scores are recorded for comparison only
+            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and r.score >= r.tau)
             if d.terminate:
                 self.finish("covered", f"every region covered (min S_k ≥ τ) at merge {d.iteration}")
                 continue
@@ -486,6 +499,14 @@ class MissionDaemon:
         finally:
             self.recorder.report_skips()
             self.sfm_not_submitted = self._stored.qsize()
+            with contextlib.suppress(Exception):  # where the SfM's time went (the loop latency's largest part)
+                fs = sorted(self.sfm.frame_s)
+                s.journal_event("sfm_timing", owner_s={k: round(v, 2) for k, v in self.sfm.owner_s.items()},
+                                owner_max_s={k: round(v, 3) for k, v in self.sfm.owner_max_s.items()},
+                                workers_s={k: round(v, 2) for k, v in self.sfm.timings.items()},
+                                frame_p50_s=round(fs[len(fs) // 2], 3) if fs else None,
+                                frame_p95_s=round(fs[min(len(fs) - 1, int(0.95 * len(fs)))], 3) if fs else None,
+                                frames=len(fs))
             try:
                 await asyncio.wait_for(self.sfm.close(), 30.0)
             except Exception as e:  # noqa: BLE001 - a merge/registration still running: do not wait for it

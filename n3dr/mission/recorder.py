@@ -5,7 +5,7 @@ arrives at a full queue is *dropped*: counted and journaled (``frame_dropped``) 
 :meth:`FrameRecorder.consume` applies the capture rule to each queued frame: it is *stored* (image
 file, then its ``frames.jsonl`` record with the body pose interpolated at the header's arrival,
 then handed to SfM) or *skipped* for a counted reason (``not_capturing``, ``spacing``, ``budget``,
-``no_pose``), journaled as counts (``frames_skipped``) every few seconds and at the end. So every
+``no_pose``, ``covered_region``), journaled as counts (``frames_skipped``) every few seconds and at the end. So every
 image received is either journaled or counted and journaled with its reason.
 """
 
@@ -65,8 +65,12 @@ class FrameRecorder:
                  source: str, image_budget: int, queue_size: int, spacing_rad: float, radius_m: float,
                  section_of: Callable[[tuple[float, float, float]], int],
                  on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0,
-                 center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25) -> None:
+                 center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25,
+                 covered: Callable[[tuple[float, float, float]], bool] | None = None) -> None:
         self.session = session
+        self.covered = covered
+        """Dynamic policies: ``covered(position)`` is true where the latest coverage decision has the
+        region covered; scan frames there are skipped (``covered_region``)."""
         self.center_m = center_m
         """Orbit centre of the sections: with it a scan image is flagged ``last_of_section`` when the
         UAV's next capture (:func:`next_capture_position`, its motion over ``motion_window_s``) lies in
@@ -152,6 +156,8 @@ class FrameRecorder:
         if att is None:
             return self._skip(uav, "no_pose")
         pos, roll, pitch, yaw = att
+        if not forced and self.covered is not None and pilot.state == PilotState.SCAN and self.covered(pos):
+            return self._skip(uav, "covered_region")
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
             return self._skip(uav, "spacing")
         if self.reserved >= self.image_budget:

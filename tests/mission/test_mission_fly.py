@@ -154,3 +154,8 @@ def test_dynamic_two_uav_mission_terminates_by_coverage_before_its_budget(sessio
         assert _transitions(events, k)[-1] == "landed"
     assert any(e["event"] == "sfm_update" and e["trigger"] in ("section", "last_image") for e in events)
     _check_last_image_triggers(session, events, min_right=0.5, min_flagged=0.5)
+    # frames in a region the latest decision has covered are not stored (the budget goes to the rest);
+    # the 3 s no-image valve may let a few through
+    skipped = sum(c["skipped"].get("covered_region", 0) for c in summary["images"])
+    assert skipped > 0, summary["images"]
+    print("covered_region skips", skipped, "stored", len(frames))
