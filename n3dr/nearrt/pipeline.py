@@ -214,6 +214,8 @@ class SfmPipeline:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._bg: list[asyncio.Task[Any]] = []
         self._iteration = 0
+        self._merges_in_flight = 0
+        """Merges scheduled and not finished (queued or running)."""
         self._refine_task: asyncio.Task[Any] | None = None
         self._refined_at = 0
         self.refinements = 0
@@ -307,8 +309,12 @@ class SfmPipeline:
         """The frame of ``uav`` submitted last is the last of its section (the recorder knows at store
         time that its next capture lies beyond the section boundary, #10): merge now (trigger
         ``last_image``) instead of when :meth:`note_section` later sees the crossing, if at least
-        ``min_images`` (default ``sfm.min_merge_images``) are pending. ``t_mono``: the trigger's time
-        (default now)."""
+        ``min_images`` (default ``sfm.min_merge_images``) are pending — ``sfm.min_merge_images``
+        while an earlier merge is still queued or running (a merge then would only wait behind it,
+        and each merge costs the owner time: the images join the next one). ``t_mono``: the
+        trigger's time (default now)."""
+        if self._merges_in_flight > 0:
+            min_images = None
         if not self._closed and self.trigger.on_last_image(uav, min_images) == "section":
             self._schedule_merge("last_image", t_mono)
 
@@ -495,6 +501,7 @@ class SfmPipeline:
         if not batch:
             return None
         fut: asyncio.Future[MergeOutcome | None] = asyncio.get_running_loop().create_future()
+        self._merges_in_flight += 1
         self._merge_requests.put_nowait((trigger, batch, time.monotonic() if t_trigger is None else t_trigger, fut))
         return fut
 
@@ -521,6 +528,7 @@ class SfmPipeline:
                     fut.set_exception(e)
                     fut.exception()  # mark retrieved: the caller may not await it
             finally:
+                self._merges_in_flight -= 1
                 self._merge_requests.task_done()
 
     def _maybe_refine_global(self, num_reg: int) -> None:

@@ -152,3 +152,36 @@ def test_prior_epipolar_error_accepts_a_true_pair_and_rejects_a_look_alike() -> 
     assert prior_epipolar_error_px(T1, T_up, cam, cam, xy1, project(T_up), m) < 0.5
     # the look-alike: keypoints of a lower-ring view 40° further round, checked against the priors of T1, T_up
     assert prior_epipolar_error_px(T1, T_up, cam, cam, xy1, project(T_far), m) > 8.0
+
+
+async def test_last_image_merges_at_a_uavs_threshold_unless_a_merge_is_in_flight(tmp_path) -> None:
+    """`SfmPipeline.note_last_image`: a closed section merges with the caller's (one UAV's) threshold,
+    but while an earlier merge is queued or running only with `sfm.min_merge_images` pending (a merge
+    then would wait behind it). The merge loop is not started, so a scheduled merge stays in flight."""
+    from types import SimpleNamespace
+
+    from n3dr.nearrt.config import SfmConfig
+    from n3dr.nearrt.pipeline import SfmPipeline
+
+    p = SfmPipeline(SfmConfig(min_merge_images=8), work_dir=tmp_path / "w", image_root=tmp_path, merges_dir=tmp_path / "m")
+
+    def arrive(n: int) -> None:
+        for _ in range(n):
+            p.trigger.on_frame(0, 3, 0.0)
+            p.trigger.count()
+            p._since_merge.append(SimpleNamespace(t_in=0.0))
+
+    arrive(3)
+    p.note_last_image(0, min_images=4)
+    assert p._merge_requests.qsize() == 0  # 3 < 4 pending
+    arrive(1)
+    p.note_last_image(0, min_images=4)
+    assert p._merge_requests.qsize() == 1 and p.trigger.pending == 0  # merged at the UAV's threshold
+    arrive(4)
+    p.note_last_image(0, min_images=4)
+    assert p._merge_requests.qsize() == 1 and p.trigger.pending == 4  # the first merge is in flight: wait
+    arrive(4)
+    p.note_last_image(0, min_images=4)
+    assert p._merge_requests.qsize() == 2 and p.trigger.pending == 0  # sfm.min_merge_images reached
+    trig, batch, _, _ = p._merge_requests.get_nowait()
+    assert trig == "last_image" and len(batch) == 4
