@@ -85,6 +85,11 @@ class NerfParams:
     c2f_start_levels: float | None = None
     c2f_end_progress: float = 0.3
     average_init_density: float = 0.01
+    # share of each batch's rays drawn from the pixels whose ray crosses an occupied cell of the
+    # occupancy grid (the object's pixels, refreshed every ray_focus_every steps) instead of from
+    # all pixels; the rest stay uniform, so the background and empty space keep their gradients
+    ray_focus: float = 0.0
+    ray_focus_every: int = 256
     # evaluation and I/O
     eval_chunk: int = 1 << 15
     checkpoint_every_iters: int = 2000
@@ -139,6 +144,9 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     # levels were still being unlocked
     target_samples_per_batch=16384,  # instant-NGP's dynamic batch: ~7-12 k rays per step once carved
     lr_final=3e-3,  # was 1e-4 over the run
+    # third pass (docs/nerf.md, "Where the rays go"): ~85 % of uniformly drawn rays missed the
+    # object; 90 % of each batch now comes from the occupancy grid's silhouette
+    ray_focus=0.9,
 )
 
 TEST = NerfParams(
