@@ -20,7 +20,7 @@ class FusionConfig(Section):
     resolve_below_ratio: float = Field(
         0.9, ge=0.0, le=1.0, description="The offline SfM also solves from scratch (full incremental mapping) when it registered fewer than this fraction.")
     inlier_threshold_m: float | Literal["auto"] = Field(
-        "auto", description="Sim3 RANSAC inlier distance, metres; auto: 3 cm (optitrack, sim) or 30 cm (loco).")
+        "auto", description="Sim3 RANSAC inlier distance, metres; auto: 1 cm (optitrack, sim) or 30 cm (loco).")
     ransac_iterations: int = Field(400, ge=10, description="RANSAC hypotheses of the Sim3 fit.")
     min_spread_ratio: float = Field(
         0.05, gt=0.0, lt=1.0, description="Camera centres whose second/first singular value is below this count as collinear (rotation from the recorded yaw).")

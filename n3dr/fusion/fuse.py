@@ -49,7 +49,9 @@ if TYPE_CHECKING:
     from n3dr.fusion.sfm import SessionModel
 
 PoseSourceName = Literal["sfm", "uav", "fused"]
-AUTO_THRESHOLD_M = {"optitrack": 0.03, "sim": 0.03, "loco": 0.30}
+# OptiTrack is accurate to a few mm: at 3 cm a near-RT model deformed by ~2 cm (re-solved
+# mid-flight) passed as all-inlier and pulled every centre 18 mm off (docs/fusion.md, stop 19)
+AUTO_THRESHOLD_M = {"optitrack": 0.01, "sim": 0.01, "loco": 0.30}
 
 
 @dataclass
