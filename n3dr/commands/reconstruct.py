@@ -55,7 +55,7 @@ def config_overrides(args: argparse.Namespace) -> dict[str, Any]:
 def run(args: argparse.Namespace, config: Any) -> int:
     from rich.console import Console
 
-    from n3dr.fusion.reconstruct import is_session, reconstruct_session
+    from n3dr.fusion.reconstruct import _progress_lines, is_session, reconstruct_session
     from n3dr.nerf.pipeline import reconstruct
 
     dataset = Path(args.dataset)
@@ -66,7 +66,9 @@ def run(args: argparse.Namespace, config: Any) -> int:
     else:
         if args.pose_source:
             console.print("note: --pose-source applies to sessions; a dataset keeps its own poses")
-        metrics = reconstruct(dataset, config.nerf, out, console=console, lpips_net=config.evaluation.lpips_net)
+        callbacks = [] if console.is_terminal else [_progress_lines(console.print)]  # the bar draws only on a terminal
+        metrics = reconstruct(dataset, config.nerf, out, console=console, lpips_net=config.evaluation.lpips_net,
+                              callbacks=callbacks)
     t = metrics["train"]
     console.print(f"trained {t['steps']} steps in {t['elapsed_s']:.0f} s ({t['it_per_s']:.1f} it/s); run folder {out}")
     return 0

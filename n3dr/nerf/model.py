@@ -130,17 +130,7 @@ class NerfModel(nn.Module):
             t0, t1 = edges[:, :-1], edges[:, 1:]
             valid = None
         else:
-            if p.occ_box is None:
-                cand = self._initial_edges(R, p.occ_candidates, o.device, train, generator)
-                hit = None
-            else:  # samples only inside the object box; the background model covers the rest
-                cand, hit = box_edges(o.detach(), d.detach(), p.occ_box, p.occ_candidates, p.near,
-                                      jitter=train, generator=generator)
-            mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
-            x = o[:, None, :] + d[:, None, :] * mid[..., None]
-            occ = self.occupancy.query(x.reshape(-1, 3)).reshape(R, -1)
-            if hit is not None:
-                occ = occ & hit[:, None]
+            cand, occ, hit = self._occupied_candidates(o, d, train, generator)
             t0, t1, valid = compact_occupied(cand, occ, p.occ_max_samples, spread=p.occ_spread)
             if self.outer is not None:
                 t0, t1, valid = self._add_outer_samples(o, d, t0, t1, valid, train, generator,
@@ -173,23 +163,32 @@ class NerfModel(nn.Module):
             n_samples=int(valid.sum()) if valid is not None else R * S,
         )
 
+    def _occupied_candidates(self, o: Tensor, d: Tensor, train: bool, gen) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Candidate edges (R, C + 1) along the rays o, d (R, 3), their occupancy (R, C) bool, box hit (R,) or None.
+
+        Candidates span the whole ray, or with ``occ_box`` only its chord through the object box
+        (the background model covers the rest); occupancy is false off the chord.
+        """
+        p = self.params
+        assert self.occupancy is not None
+        if p.occ_box is None:
+            cand, hit = self._initial_edges(o.shape[0], p.occ_candidates, o.device, train, gen), None
+        else:
+            cand, hit = box_edges(o.detach(), d.detach(), p.occ_box, p.occ_candidates, p.near, jitter=train, generator=gen)
+        mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
+        x = o[:, None, :] + d[:, None, :] * mid[..., None]
+        occ = self.occupancy.query(x.reshape(-1, 3)).reshape(o.shape[0], -1)
+        return cand, (occ if hit is None else occ & hit[:, None]), hit
+
     @torch.no_grad()
     def hits_occupied(self, o: Tensor, d: Tensor) -> Tensor:
         """(R,) bool: the ray o, d (R, 3) crosses an occupied cell of the (inner) occupancy grid.
 
         Every ray does when the model has no grid or the grid has not been estimated yet.
         """
-        p = self.params
         if self.occupancy is None or int(self.occupancy.n_updates) == 0:
             return torch.ones(o.shape[0], dtype=torch.bool, device=o.device)
-        if p.occ_box is None:
-            cand, hit = self._initial_edges(o.shape[0], p.occ_candidates, o.device, False, None), None
-        else:
-            cand, hit = box_edges(o, d, p.occ_box, p.occ_candidates, p.near)
-        mid = 0.5 * (cand[:, 1:] + cand[:, :-1])
-        x = o[:, None, :] + d[:, None, :] * mid[..., None]
-        occ = self.occupancy.query(x.reshape(-1, 3)).reshape(o.shape[0], -1).any(dim=-1)
-        return occ if hit is None else occ & hit
+        return self._occupied_candidates(o, d, False, None)[1].any(dim=-1)
 
     @torch.no_grad()
     def _add_outer_samples(self, o: Tensor, d: Tensor, t0: Tensor, t1: Tensor, valid: Tensor, train: bool,

@@ -264,6 +264,7 @@ class Trainer:
             lr = p.camera_lr if name == "camera_opt" else p.lr
             self.optimizers[name] = make_adam(params_, lr, (p.adam_beta1, p.adam_beta2))
         self.focus_idx: torch.Tensor | None = None  # ray_focus: the object's pixels (refreshed in training)
+        self.focus_step = 0  # the step focus_idx was traced at
         self.step = 0
         self.n_rays = p.rays_per_batch  # rays of the next step (dynamic with target_samples_per_batch)
         self.elapsed_s = 0.0
@@ -397,8 +398,8 @@ class Trainer:
         self.step += 1
         if self.model.occupancy is not None and self.step >= p.occ_warmup_iters and self.step % p.occ_update_every == 0:
             self.model.update_occupancy(self.dev_gen)
-            if p.ray_focus > 0 and (self.focus_idx is None or self.step % p.ray_focus_every < p.occ_update_every):
-                self.focus_idx = focus_pixels(self.model, self.data, cam_opt)
+            if p.ray_focus > 0 and (self.focus_idx is None or self.step - self.focus_step >= p.ray_focus_every):
+                self.focus_idx, self.focus_step = focus_pixels(self.model, self.data, cam_opt), self.step
         if p.target_samples_per_batch:
             self.n_rays = next_batch_rays(self.n_rays, out.n_samples, p.target_samples_per_batch, p.max_rays_per_batch)
         mse = float(terms["rgb"].detach())
@@ -418,9 +419,6 @@ class Trainer:
         n_rays_total = 0
         steps_here = 0
         t_here = time.perf_counter()
-        # plain periodic lines when the console is not a terminal (a log file, CI, the demo's tee)
-        plain_every_s = 0.0 if self.console.is_terminal or self.cfg.preset == "test" else 30.0
-        last_line = t_here
         with Progress(
             TextColumn("[bold]nerf[/]"), BarColumn(), TextColumn("{task.percentage:>5.1f}%"),
             TextColumn("{task.fields[info]}"), TimeElapsedColumn(), TimeRemainingColumn(),
@@ -442,13 +440,6 @@ class Trainer:
                     its = steps_here / max(time.perf_counter() - t_here, 1e-9)
                     bar.update(task, completed=min(self.progress(), 1.0) * 1000,
                                info=f"{its:.1f} it/s loss {stats['loss']:.4f} PSNR {psnr_ema:.2f}")
-                    now = time.perf_counter()
-                    if plain_every_s and now - last_line >= plain_every_s:  # logs: a bar does not redraw there
-                        last_line = now
-                        self.console.print(
-                            f"nerf: step {self.step}, {100 * min(self.progress(), 1.0):.0f} % "
-                            f"({self.elapsed_s / 60:.1f} of {p.max_minutes:g} min), {its:.1f} it/s, "
-                            f"loss {stats['loss']:.4f}, train PSNR {psnr_ema:.2f} dB", highlight=False)
         self.save_checkpoint()
         self.write_refined_poses()
         wall = max(time.perf_counter() - t_here, 1e-9)
