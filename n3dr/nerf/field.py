@@ -77,16 +77,20 @@ class DensityField(nn.Module):
 class NerfactoField(nn.Module):
     """Nerfacto field: hash grid → density MLP (density + geometry feature) → colour MLP.
 
-    The colour MLP sees SH(direction, degree 4), the geometry feature and a per-image
-    appearance embedding (the mean embedding when no image index is given).
+    The colour MLP sees SH(direction) up to ``view_sh_degree`` (exclusive: 4 → 16 values, the
+    nerfacto default; 1 → a constant, i.e. colour independent of the view), the geometry feature
+    and a per-image appearance embedding (the mean embedding when no image index is given).
     """
 
     def __init__(self, n_images: int, n_levels: int = 16, log2_table_size: int = 19,
                  base_res: int = 16, max_res: int = 2048, geo_feat_dim: int = 15,
                  hidden_dim: int = 64, n_hidden_layers: int = 1, hidden_dim_color: int = 64,
                  n_hidden_layers_color: int = 2, appearance_dim: int = 32,
-                 average_init_density: float = 0.01) -> None:
+                 average_init_density: float = 0.01, view_sh_degree: int = 4) -> None:
         super().__init__()
+        if not 1 <= view_sh_degree <= 4:
+            raise ValueError(f"view_sh_degree must be 1..4, got {view_sh_degree}")
+        self.n_sh = view_sh_degree * view_sh_degree
         self.encoding = HashEncoding(n_levels, 2, log2_table_size, base_res, max_res)
         self.geo_feat_dim = geo_feat_dim
         self.base_mlp = mlp(self.encoding.n_output_dims, hidden_dim, n_hidden_layers, 1 + geo_feat_dim)
@@ -94,7 +98,7 @@ class NerfactoField(nn.Module):
         self.appearance = nn.Embedding(max(n_images, 1), appearance_dim) if appearance_dim > 0 else None
         if self.appearance is not None:
             nn.init.normal_(self.appearance.weight, std=0.01)
-        self.color_mlp = mlp(16 + geo_feat_dim + appearance_dim, hidden_dim_color, n_hidden_layers_color, 3)
+        self.color_mlp = mlp(self.n_sh + geo_feat_dim + appearance_dim, hidden_dim_color, n_hidden_layers_color, 3)
         self.average_init_density = average_init_density
 
     def density_and_feature(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -117,7 +121,7 @@ class NerfactoField(nn.Module):
     def forward(self, x: Tensor, d: Tensor, image_idx: Tensor | None) -> tuple[Tensor, Tensor]:
         """Density (N,) and colour (N, 3) of points x (N, 3) seen along unit directions d (N, 3)."""
         density, feat = self.density_and_feature(x)
-        parts = [spherical_harmonics_deg4(d), feat]
+        parts = [spherical_harmonics_deg4(d)[:, : self.n_sh], feat]
         app = self.appearance_of(image_idx, x.shape[0], x.device)
         if app is not None:
             parts.append(app)

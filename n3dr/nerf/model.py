@@ -54,6 +54,7 @@ class NerfModel(nn.Module):
         self.field = NerfactoField(
             n_images, p.n_levels, p.log2_table_size, p.base_res, p.max_res, p.geo_feat_dim,
             p.hidden_dim, 1, p.hidden_dim_color, 2, p.appearance_dim, p.average_init_density,
+            p.view_sh_degree,
         )
         self.proposals = nn.ModuleList()
         self.occupancy: OccupancyGrid | None = None

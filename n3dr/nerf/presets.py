@@ -25,6 +25,7 @@ class NerfParams:
     hidden_dim_color: int = 64
     appearance_dim: int = 32
     geo_feat_dim: int = 15
+    view_sh_degree: int = 4  # SH bands of the view direction fed to the colour MLP (4: 16 values; 1: view-independent colour)
     # sampling
     sampler: Literal["proposal", "occupancy"] = "proposal"
     n_prop_samples: tuple[int, ...] = (256, 96)

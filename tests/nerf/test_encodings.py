@@ -118,3 +118,31 @@ def test_spherical_harmonics_hand_values_and_orthonormality():
     Y = spherical_harmonics_deg4(torch.from_numpy(d)).numpy()
     G = 4 * math.pi * Y.T @ Y / n
     np.testing.assert_allclose(G, np.eye(16), atol=2e-3)  # quadrature error of 20k points
+
+
+@pytest.mark.parametrize("degree", [1, 2, 4])
+def test_view_sh_degree_sets_how_much_the_colour_can_depend_on_the_view(degree):
+    """Degree 1 feeds only the constant SH band: the colour of a point is the same from every
+    direction (to float precision); higher degrees let it vary, and the colour MLP's input is
+    degree² SH values + the geometry feature."""
+    from n3dr.nerf.field import NerfactoField
+
+    torch.manual_seed(0)
+    field = NerfactoField(n_images=3, n_levels=4, log2_table_size=10, max_res=64, appearance_dim=0,
+                          view_sh_degree=degree)
+    assert field.color_mlp[0].in_features == degree * degree + field.geo_feat_dim
+    x = torch.rand(1, 3).expand(64, 3) * 0.5
+    d = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
+    _, rgb = field(x, d, None)
+    spread = float((rgb.max(dim=0).values - rgb.min(dim=0).values).max())
+    if degree == 1:
+        assert spread < 1e-6
+    else:
+        assert spread > 1e-4  # a random colour MLP is not constant in a 4- or 16-value input
+
+
+def test_view_sh_degree_out_of_range_is_refused():
+    from n3dr.nerf.field import NerfactoField
+
+    with pytest.raises(ValueError, match="view_sh_degree"):
+        NerfactoField(n_images=1, n_levels=2, log2_table_size=8, max_res=16, view_sh_degree=5)
