@@ -53,6 +53,22 @@ def _subsample(p: np.ndarray, c: np.ndarray | None, n: int, rng: np.random.Gener
     return p[i], (c[i] if c is not None else None)
 
 
+LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114])
+"""Rec. 601 luma weights: what a monochrome sensor's grey level approximates."""
+
+
+def is_grey(colors: np.ndarray, tol: float = 1.0 / 255.0) -> bool:
+    """True when every colour (N, 3) has equal channels within ``tol`` (a monochrome capture)."""
+    c = np.asarray(colors, dtype=np.float64)
+    return bool(len(c) == 0 or float(np.max(np.ptp(c, axis=1))) <= tol)
+
+
+def to_grey(colors: np.ndarray) -> np.ndarray:
+    """Colours (N, 3) → their luma repeated on three channels (N, 3)."""
+    y = np.asarray(colors, dtype=np.float64) @ LUMA_WEIGHTS
+    return np.repeat(y[:, None], 3, axis=1)
+
+
 def _mean_std(v: list[float]) -> dict[str, float]:
     a = np.asarray(v, dtype=np.float64)
     fin = a[np.isfinite(a)]
@@ -162,6 +178,11 @@ def evaluate_clouds(recon_m: np.ndarray, reference_m: np.ndarray, cfg: Evaluatio
     rec_g, _ = _subsample(rec, None, cfg.chamfer_points, rng)
     ref_g, _ = _subsample(ref, None, cfg.chamfer_points, rng)
     shading = "colors" if recon_colors is not None and reference_colors is not None else "normals"
+    if shading == "colors" and (is_grey(recon_colors) or is_grey(reference_colors)):
+        # a monochrome capture (the AI-deck's BW camera) against a coloured reference: compare both
+        # in grey, else PSNR / SSIM / LPIPS score the reference's hue, which no grey cloud can have
+        shading = "grey"
+        recon_colors, reference_colors = to_grey(recon_colors), to_grey(reference_colors)
     rec_r, rec_c = _subsample(rec, recon_colors, cfg.render_points, rng)
     ref_r, ref_c = _subsample(ref, reference_colors, cfg.render_points, rng)
     renderer = _Renderer(ref, cfg, shading)

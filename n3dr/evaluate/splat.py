@@ -11,7 +11,8 @@ cameras and scoring the image pairs (PSNR, SSIM, LPIPS). Both clouds go through 
   median nearest-neighbour spacing, so a uniformly sampled surface renders without holes whatever
   its density; 1.5 × in ``n3dr evaluate``), ``f · radius / depth`` pixels in radius (1 to ``max_radius_px``: at least the pixel and its 4 neighbours), z-buffered: the
   nearest splat wins a pixel. Background black.
-* **Shading** — the points' colours when both clouds have them (``"colors"``), otherwise a
+* **Shading** — the points' colours when both clouds have them (``"colors"``; both in Rec. 601
+  grey, ``"grey"``, when one of them is monochrome), otherwise a
   head-light Lambert grey from normals estimated with open3d (``"normals"``: 0.15 + 0.85 |n · v|),
   which compares shape, not texture.
 """

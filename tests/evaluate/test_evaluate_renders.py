@@ -64,3 +64,23 @@ def test_image_scores_psnr_of_known_images() -> None:
     s = image_scores([a], [b], lp)
     assert s["psnr"]["mean"] == pytest.approx(20.0)
     assert s["lpips"]["mean"] > 0.0
+
+
+def test_a_grey_cloud_is_scored_in_grey_against_a_coloured_reference(solid) -> None:
+    """A monochrome capture's cloud that carries the reference's luma exactly is a perfect match
+    in grey (PSNR > 100 dB: only float rounding of the luma differs, SSIM 1); scored in colour the
+    same cloud would be penalised for the missing hue."""
+    from n3dr.evaluate.report import is_grey, to_grey
+
+    pts, _ = sample_mesh_uniform(*solid, 20_000, seed=1)
+    rng = np.random.default_rng(3)
+    colours = rng.uniform(0.0, 1.0, size=(len(pts), 3))  # saturated random texture
+    grey = to_grey(colours)
+    assert is_grey(grey) and not is_grey(colours)
+    np.testing.assert_allclose(grey[:, 0], colours @ [0.299, 0.587, 0.114])
+    cfg = EvaluationConfig(render_views=3, render_size_px=96, chamfer_points=20_000, registration="none")
+    m, _ = evaluate_clouds(pts, pts, cfg, recon_colors=grey, reference_colors=colours)
+    assert m["render"]["shading"] == "grey"
+    assert m["psnr"]["mean"] > 100.0 and m["ssim"]["mean"] == pytest.approx(1.0, abs=1e-9)
+    both, _ = evaluate_clouds(pts, pts, cfg, recon_colors=colours, reference_colors=colours)
+    assert both["render"]["shading"] == "colors" and both["psnr"]["mean"] == float("inf")
