@@ -57,10 +57,14 @@ LUMA_WEIGHTS = np.array([0.299, 0.587, 0.114])
 """Rec. 601 luma weights: what a monochrome sensor's grey level approximates."""
 
 
-def is_grey(colors: np.ndarray, tol: float = 1.0 / 255.0) -> bool:
-    """True when every colour (N, 3) has equal channels within ``tol`` (a monochrome capture)."""
+def is_grey(colors: np.ndarray, tol: float = 4.0 / 255.0) -> bool:
+    """True when 99 % of the colours (N, 3) have equal channels within ``tol`` (a monochrome capture).
+
+    A NeRF trained on grey images predicts three channels that agree to a few 8-bit levels (the
+    demo's cloud: at most 2/255 apart), a textured reference differs by up to the full range.
+    """
     c = np.asarray(colors, dtype=np.float64)
-    return bool(len(c) == 0 or float(np.max(np.ptp(c, axis=1))) <= tol)
+    return bool(len(c) == 0 or float(np.percentile(np.ptp(c, axis=1), 99.0)) <= tol)
 
 
 def to_grey(colors: np.ndarray) -> np.ndarray:

@@ -77,6 +77,7 @@ def test_a_grey_cloud_is_scored_in_grey_against_a_coloured_reference(solid) -> N
     colours = rng.uniform(0.0, 1.0, size=(len(pts), 3))  # saturated random texture
     grey = to_grey(colours)
     assert is_grey(grey) and not is_grey(colours)
+    assert is_grey(np.clip(grey + rng.integers(-1, 2, size=grey.shape) / 255.0, 0, 1))  # 8-bit rounding of a grey NeRF
     np.testing.assert_allclose(grey[:, 0], colours @ [0.299, 0.587, 0.114])
     cfg = EvaluationConfig(render_views=3, render_size_px=96, chamfer_points=20_000, registration="none")
     m, _ = evaluate_clouds(pts, pts, cfg, recon_colors=grey, reference_colors=colours)
