@@ -138,3 +138,48 @@ class BackgroundModel(nn.Module):
 
     def forward(self, d: Tensor) -> Tensor:
         return torch.sigmoid(self.mlp(spherical_harmonics_deg4(d)))
+
+
+def sphere_exit_points(o: Tensor, d: Tensor, radius: float) -> Tensor:
+    """Where rays leave the sphere ‖x‖ = radius about the origin: (R, 3) from origins o (R, 3), unit d (R, 3).
+
+    The larger root of ‖o + t d‖ = radius; for an origin outside the sphere whose ray misses it the
+    discriminant is clamped to zero (the point of closest approach, scaled onto the sphere).
+    """
+    b = (o * d).sum(-1)
+    c = (o * o).sum(-1) - radius * radius
+    t = -b + torch.sqrt(torch.clamp(b * b - c, min=0.0))
+    return o + d * t[:, None]
+
+
+class ShellBackground(nn.Module):
+    """Background with parallax: colour from where the ray crosses concentric spheres (R, 3) → RGB.
+
+    A room's walls seen from an orbit move against each other between views; a function of the ray
+    direction alone (:class:`BackgroundModel`) can only blur them, and box-only sampling then fills
+    the object's box with fog to explain them. Here each ray's exit point through every shell of
+    ``radii`` (normalised scene units, about the scene centre; the cameras are at
+    ``camera_distance``) is hash-encoded (one small grid per shell, the point mapped from the
+    sphere into [0, 1]³); the features of all shells and SH(d) go through one small MLP, which picks
+    per direction the shell nearest the true depth — a multi-sphere image of the surroundings with
+    one grid look-up per shell and ray instead of samples along it (NeRF++'s outer volume reduced
+    to a few shells).
+    """
+
+    def __init__(self, radii: tuple[float, ...] = (4.0, 8.0, 16.0), n_levels: int = 8, log2_table_size: int = 15,
+                 base_res: int = 16, max_res: int = 512, width: int = 64) -> None:
+        super().__init__()
+        if not radii or any(r <= 0 for r in radii):
+            raise ValueError(f"background shells need positive radii, got {radii}")
+        self.radii = tuple(float(r) for r in radii)
+        self.encodings = nn.ModuleList(HashEncoding(n_levels, 2, log2_table_size, base_res, max_res) for _ in self.radii)
+        n_in = sum(e.n_output_dims for e in self.encodings) + 16
+        self.mlp = mlp(n_in, width, 1, 3)
+
+    def forward(self, o: Tensor, d: Tensor) -> Tensor:
+        feats = [spherical_harmonics_deg4(d)]
+        for r, enc in zip(self.radii, self.encodings, strict=True):
+            u = (sphere_exit_points(o, d, r) / r + 1.0) * 0.5  # on the sphere → inside [0, 1]^3
+            feats.append(enc(u.clamp(0.0, 1.0)))
+        return torch.sigmoid(self.mlp(torch.cat(feats, dim=-1)))
+

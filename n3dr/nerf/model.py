@@ -14,7 +14,7 @@ from torch import Tensor, nn
 
 from n3dr.nerf import losses as L
 from n3dr.nerf.camera_opt import CameraOptimizer
-from n3dr.nerf.field import BackgroundModel, DensityField, NerfactoField
+from n3dr.nerf.field import BackgroundModel, DensityField, NerfactoField, ShellBackground
 from n3dr.nerf.presets import NerfParams
 from n3dr.nerf.renderer import composite, expected_depth, median_depth, render_weights
 from n3dr.nerf.samplers import (
@@ -72,7 +72,11 @@ class NerfModel(nn.Module):
         self.outer: OccupancyGrid | None = None
         if self.occupancy is not None and p.occ_box is not None and p.occ_outer:
             self.outer = OccupancyGrid(p.occ_outer_res, 0.01, 0.95, 2.0 * p.occ_box / p.occ_candidates, box_half=None)
-        self.background = BackgroundModel() if p.background == "mlp" else None
+        self.background: nn.Module | None = None
+        if p.background == "mlp":
+            self.background = BackgroundModel()
+        elif p.background == "shells":
+            self.background = ShellBackground(tuple(p.camera_distance * f for f in p.background_shells))
         # gauge-fixed: the corrections cannot move the rig as a whole (see camera_opt.py)
         self.camera_opt = CameraOptimizer(n_images, camera_opt, gauge_fix=True)  # type: ignore[arg-type]
 
@@ -155,7 +159,7 @@ class NerfModel(nn.Module):
             rgb = rgb.index_put((vf.nonzero().squeeze(-1),), rgb_v)
             dens, rgb = dens.reshape(R, S), rgb.reshape(R, S, 3)
         weights, _ = render_weights(dens.float(), (t1 - t0))
-        bg = self._background(d, rgb, weights)
+        bg = self._background(o, d, rgb, weights)
         out_rgb, acc = composite(rgb.float(), weights, bg)
         return RenderOutput(
             rgb=out_rgb, accumulation=acc, depth=median_depth(weights, mid),
@@ -252,11 +256,14 @@ class NerfModel(nn.Module):
         before = torch.cumsum(sd, dim=-1) - sd  # optical depth before each sample
         return valid & (before < -math.log(min_transmittance))
 
-    def _background(self, d: Tensor, rgb: Tensor, weights: Tensor) -> Tensor:
+    def _background(self, o: Tensor, d: Tensor, rgb: Tensor, weights: Tensor) -> Tensor:
         kind = self.params.background
         if kind == "mlp":
             assert self.background is not None
             return self.background(d)
+        if kind == "shells":
+            assert self.background is not None
+            return self.background(o, d)
         if kind == "white":
             return torch.ones(3, device=d.device)
         if kind == "black":

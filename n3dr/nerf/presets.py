@@ -60,7 +60,9 @@ class NerfParams:
     camera_distance: float = 2.0
     near: float = 0.05
     far: float = 1000.0
-    background: Literal["mlp", "last_sample", "white", "black"] = "mlp"
+    background: Literal["mlp", "shells", "last_sample", "white", "black"] = "mlp"
+    # background = "shells": radii of the background's spheres as multiples of camera_distance
+    background_shells: tuple[float, ...] = (2.0, 4.0, 8.0)
     # optimisation
     rays_per_batch: int = 4096
     # instant-NGP's dynamic batch: when set, the rays of each step are resized so that a step
@@ -105,7 +107,7 @@ class NerfParams:
     @staticmethod
     def from_dict(d: dict) -> NerfParams:
         d = dict(d)
-        for k in ("n_prop_samples", "prop_max_res"):
+        for k in ("n_prop_samples", "prop_max_res", "background_shells"):
             if k in d:
                 d[k] = tuple(d[k])
         return NerfParams(**d)
@@ -148,6 +150,10 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     # third pass (docs/nerf.md, "Where the rays go"): ~85 % of uniformly drawn rays missed the
     # object; 90 % of each batch now comes from the occupancy grid's silhouette
     ray_focus=0.9,
+    # fifth pass (docs/nerf.md, "A background with parallax"): the room's walls from where each ray
+    # crosses three shells (2×, 4×, 8× the camera distance) instead of from its direction alone;
+    # the lab's room at 3 min: 23.5 → 27.8 dB object, 19.2 → 25.2 dB full frame; printed (sky) a tie
+    background="shells",
 )
 
 TEST = NerfParams(

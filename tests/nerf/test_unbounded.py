@@ -15,7 +15,8 @@ SMALL = CPU.with_(n_levels=8, log2_table_size=15, base_res=8, max_res=256, hidde
                   occ_res=32, occ_candidates=96, occ_max_samples=32, occ_update_every=8, occ_warmup_iters=16,
                   occ_outer_res=32, occ_outer_candidates=48, occ_outer_max_samples=12,
                   rays_per_batch=512, target_samples_per_batch=None, max_iters=400, max_minutes=5.0, c2f_start_levels=None,
-                  eval_chunk=1 << 12)
+                  eval_chunk=1 << 12,
+                  background="mlp")  # the unbounded mode against the direction-only background it was built for
 def test_outer_samples_are_sorted_outside_the_box_and_merge_with_inner_ones():
     m = NerfModel(SMALL.with_(occ_outer=True), 1, "off")
     o = torch.tensor([[0.0, 0.0, -3.0], [0.0, 3.0, -3.0]])
