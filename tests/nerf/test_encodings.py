@@ -133,7 +133,8 @@ def test_view_sh_degree_sets_how_much_the_colour_can_depend_on_the_view(degree):
     assert field.color_mlp[0].in_features == degree * degree + field.geo_feat_dim
     x = torch.rand(1, 3).expand(64, 3) * 0.5
     d = torch.nn.functional.normalize(torch.randn(64, 3), dim=-1)
-    _, rgb = field(x, d, None)
+    with torch.no_grad():
+        _, rgb = field(x, d, None)
     spread = float((rgb.max(dim=0).values - rgb.min(dim=0).values).max())
     if degree == 1:
         assert spread < 1e-6
