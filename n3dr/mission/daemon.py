@@ -130,7 +130,7 @@ class MissionDaemon:
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
         )
         self.covered_regions: frozenset[int] = frozenset()
-        """Regions the latest coverage decision has covered (S_k ≥ τ_k; none for the gain policy)."""
+        """Regions the latest coverage decision has covered (S_k ≥ τ_k and f_k ≥ f_min; none for the gain policy)."""
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)
         self.outcome: str | None = None
@@ -401,18 +401,19 @@ class MissionDaemon:
             self.last_decision = d
             rec = {"iteration": d.iteration, "terminate": d.terminate, "policy": d.policy,
                    "scores": [round(r.score, 4) for r in d.regions], "taus": [r.tau for r in d.regions],
+                   "seen": [None if r.seen is None else round(r.seen, 3) for r in d.regions],
                    "plans": [{"uav": p.uav, "region": p.region, "goal_m": [round(v, 3) for v in p.position_m],
                               "yaw_rad": round(p.yaw_rad, 3)} for p in d.plans],
                    "planning_s": round(time.monotonic() - t0, 3), "loop_latency_s": round(lat, 3)}
             self.decisions.append(rec)
             self.session.journal_event("coverage_decision", **rec)
-            self.event(f"coverage: S={rec['scores']} τ={rec['taus']} → " +
+            self.event(f"coverage: S={rec['scores']} τ={rec['taus']} seen={rec['seen']} → " +
                        ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" for p in d.plans)))
             if self.policy == "static":
                 continue  # the static orbit flies on; the scores are recorded for comparison only
-            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and r.score >= r.tau)
+            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and r.covered)
             if d.terminate:
-                self.finish("covered", f"every region covered (min S_k ≥ τ) at merge {d.iteration}")
+                self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
                 continue
             for plan in d.plans:
                 if self.pilots[plan.uav].state == PilotState.SCAN:

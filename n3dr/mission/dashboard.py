@@ -33,7 +33,8 @@ def sfm_line(d: Any) -> str:
         cov = "coverage: -"
     else:
         cov = "coverage: " + " ".join(
-            f"{r.score:.2f}" + (f"/{r.tau:.0f}" if r.tau is not None else "") for r in dec.regions
+            f"{r.score:.2f}" + (f"/{r.tau:.0f}" if r.tau is not None else "") + (f" {r.seen:.0%}" if r.seen is not None else "")
+            for r in dec.regions
         ) + (" covered" if dec.terminate else "")
     return f"{sfm} | {cov}"
 
@@ -142,7 +143,8 @@ def coverage_bars(d: Any, width: int = 24) -> list[str]:
         thr = r.tau if r.tau is not None else (dec.threshold or 1.0)
         frac = min(1.0, r.score / thr) if thr else 0.0
         n = int(round(frac * width))
-        out.append(f"R{r.index} [{'█' * n}{'·' * (width - n)}] {r.score:.2f}" + (f" / τ {thr:.0f}" if r.tau is not None else f" / {thr:.2f}"))
+        out.append(f"R{r.index} [{'█' * n}{'·' * (width - n)}] {r.score:.2f}" + (f" / τ {thr:.0f}" if r.tau is not None else f" / {thr:.2f}")
+                   + (f", seen {r.seen:.0%}" if r.seen is not None else ""))
     if dec.terminate:
         out.append("covered: every region reached its threshold")
     return out

@@ -7,12 +7,14 @@ to a distinct region through :mod:`n3dr.planning.assignment` (safe, feasible pat
   and the mission ends after ``planning.static_laps`` orbits (shared between the UAVs). Scores
   are Algorithm 1's, for display only.
 * ``algorithm1`` — S_k = |C_k| (counted on the object cluster thinned to one point per
-  ``planning.coverage_voxel_m`` voxel, so S_k saturates once the region is covered); terminate
-  when every S_k ≥ τ_k, where τ_k is ``mission.tau_coverage`` or, with ``"auto"``,
-  :func:`~n3dr.planning.coverage.auto_tau` of the region's visible object surface and the
-  observed density; otherwise the UAV(s) go to the region(s) with the smallest S_k / τ_k (ties:
-  the shorter flight), waypoint at the region's centre on the orbit at the UAV's altitude,
-  yaw ψ = atan2(y_obj − y_uav, x_obj − x_uav).
+  ``planning.coverage_voxel_m`` voxel, so S_k saturates once the region is covered) and, with
+  registered cameras, f_k = the seen fraction of the region's visible hull
+  (:mod:`~n3dr.planning.view_coverage`); a region is covered when S_k ≥ τ_k (τ_k is
+  ``mission.tau_coverage`` or, with ``"auto"``, :func:`~n3dr.planning.coverage.auto_tau` of the
+  region's visible object surface and the observed density) and f_k ≥ ``view_min_fraction``;
+  terminate when every region is; otherwise the UAV(s) go to the region(s) with the smallest
+  min(S_k / τ_k, f_k / f_min) (ties: the shorter flight), waypoint at the region's centre on the
+  orbit at the UAV's altitude, yaw ψ = atan2(y_obj − y_uav, x_obj − x_uav).
 * ``gain`` — coverage is the fraction of each region's surface-direction bins with enough
   well-triangulated points (:func:`n3dr.planning.coverage.direction_coverage`); terminate when
   every region reaches ``gain_terminate_fraction``; otherwise pick the assignment with the
@@ -50,6 +52,7 @@ from n3dr.planning.coverage import (
     well_triangulated,
 )
 from n3dr.planning.errors import PlanningError
+from n3dr.planning.view_coverage import ViewCoverage, hull_view_coverage
 from n3dr.planning.waypoints import Limits, Waypoint
 
 POLICIES = ("static", "algorithm1", "gain")
@@ -88,6 +91,12 @@ class PlannerSettings:
     gain_min_triangulation_deg: float = 5.0
     gain_terminate_fraction: float = 0.9
     gain_travel_offset_m: float = 0.3
+    view_min_fraction: float = 0.0
+    """algorithm1: f_k a covered region needs (0: the view rule is off)."""
+    view_min_cameras: int = 3
+    view_own_cameras: int = 2
+    view_max_incidence_deg: float = 70.0
+    view_min_spread_deg: float = 5.0
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
@@ -153,6 +162,11 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         gain_min_triangulation_deg=p.gain_min_triangulation_deg,
         gain_terminate_fraction=p.gain_terminate_fraction,
         gain_travel_offset_m=p.gain_travel_offset_m,
+        view_min_fraction=p.view_min_fraction,
+        view_min_cameras=p.view_min_cameras,
+        view_own_cameras=p.view_own_cameras,
+        view_max_incidence_deg=p.view_max_incidence_deg,
+        view_min_spread_deg=p.view_min_spread_deg,
     )
 
 
@@ -166,6 +180,10 @@ class RegionScore:
     center_m: tuple[float, float, float]
     tau: float | None = None
     """This region's threshold (τ_k; None for the gain policy)."""
+    seen: float | None = None
+    """f_k, the seen fraction of the region's visible hull (None: no cameras or the view rule off)."""
+    covered: bool = False
+    """The policy's verdict for this region (algorithm1: S_k ≥ τ_k and f_k ≥ f_min)."""
 
 
 @dataclass(frozen=True)
@@ -220,6 +238,8 @@ class CoverageDecision:
             centroid_m=[round(v, 6) for v in self.centroid_m],
             points=[r.points for r in self.regions],
             taus=None if self.policy == "gain" else [int(r.tau) for r in self.regions if r.tau is not None],
+            seen=None if all(r.seen is None for r in self.regions) else [None if r.seen is None else round(r.seen, 4) for r in self.regions],
+            covered=[bool(r.covered) for r in self.regions],
             counts=dict(self.counts),
             min_separation_m=None if self.min_separation_m is None or not np.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
         )
@@ -268,17 +288,34 @@ def region_scores(prep: PreparedCloud, settings: PlannerSettings,
     if settings.tau_coverage is not None:
         return S, np.full(g.regions, int(settings.tau_coverage)), stats
     c = prep.centroid_m
-    if settings.object_box_m is not None:
-        half = np.asarray(settings.object_box_m[1], dtype=float)
-    elif len(prep.points_m):
-        d = np.abs(prep.points_m - c)
-        half = np.maximum(np.percentile(d, 98, axis=0), 0.01)
-    else:
-        half = np.full(3, 0.05)
-    areas = visible_area_m2(c, half, c, g, settings.max_incidence_deg)
+    areas = visible_area_m2(c, _box_half(prep, settings), c, g, settings.max_incidence_deg)
     tau, rho = auto_tau(S, areas, fraction=settings.tau_fraction, min_points=settings.tau_min_points, top=settings.tau_top_regions)
     stats["rho_ref_per_m2"] = int(round(rho))
     return S, tau, stats
+
+
+def view_scores(prep: PreparedCloud, settings: PlannerSettings, camera_centers_m: np.ndarray | None) -> ViewCoverage | None:
+    """f_k of every region (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) on the object's
+    box about C_obj (the orbit plan's size, else the cluster's extent, as for the automatic τ);
+    None without cameras or with ``view_min_fraction`` = 0."""
+    cams = None if camera_centers_m is None else np.asarray(camera_centers_m, dtype=float).reshape(-1, 3)
+    if settings.view_min_fraction <= 0 or cams is None or not len(cams):
+        return None
+    c = prep.centroid_m
+    return hull_view_coverage(c, _box_half(prep, settings), c, settings.geom, cams,
+                              visible_incidence_deg=settings.max_incidence_deg,
+                              max_incidence_deg=settings.view_max_incidence_deg,
+                              min_cameras=settings.view_min_cameras, own_cameras=settings.view_own_cameras,
+                              min_spread_deg=settings.view_min_spread_deg)
+
+
+def _box_half(prep: PreparedCloud, settings: PlannerSettings) -> np.ndarray:
+    """Half extent (3,) of the object's box: the orbit plan's, else the cluster's 98th percentile about C_obj."""
+    if settings.object_box_m is not None:
+        return np.asarray(settings.object_box_m[1], dtype=float)
+    if len(prep.points_m):
+        return np.maximum(np.percentile(np.abs(prep.points_m - prep.centroid_m), 98, axis=0), 0.01)
+    return np.full(3, 0.05)
 
 
 def _plans(safe: SafePlan, states: list[UavState]) -> tuple[UavPlan, ...]:
@@ -339,9 +376,17 @@ def decide(
         )
         scores = cov.fraction
         terminate = bool(scores.min() >= settings.gain_terminate_fraction)
+        covered = scores >= settings.gain_terminate_fraction
+        seen = None
     else:
         scores = points.astype(float)
-        terminate = bool((points >= taus).all())
+        view = view_scores(prep, settings, inp.camera_centers_m)
+        seen = None if view is None else view.fraction
+        ratio = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)  # 1 = just covered
+        if seen is not None:
+            ratio = np.minimum(ratio, seen / settings.view_min_fraction)
+        covered = ratio >= 1.0
+        terminate = bool(covered.all())
 
     safe: SafePlan | None = None
     if policy == "static":
@@ -353,14 +398,14 @@ def decide(
                 safe = assign(states, ranked_tuples(np.zeros(g.regions), states, g), g, c, settings.limits)
     elif not terminate:
         if policy == "algorithm1":
-            ratio = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)  # 1 = just covered
             candidates = ranked_tuples(np.round(ratio, 9), states, g)
         else:
             candidates = _gain_candidates(cov.observable, cov.deficit, states, g, settings.gain_travel_offset_m)
         safe = assign(states, candidates, g, c, settings.limits)
 
     is_gain = policy == "gain"
-    regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k], None if is_gain else float(taus[k]))
+    regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k], None if is_gain else float(taus[k]),
+                                None if seen is None else float(seen[k]), bool(covered[k]))
                     for k in range(g.regions))
     return CoverageDecision(
         policy=policy,

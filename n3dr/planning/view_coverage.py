@@ -1,0 +1,128 @@
+"""Has each region's surface been *seen*? The view half of Algorithm 1's stop rule (pure numpy).
+
+S_k (:func:`~n3dr.planning.policies.region_scores`) counts SfM points, and a point counts for
+region k once one camera of region k faces it. That is met too early: points of a region that
+neighbouring cameras glimpsed obliquely, or that one camera on the region's edge faced, fill
+S_k while the region's surface has not been imaged from its own arc (measured on the lab:
+the demo's mission stopped with one quadrant never flown, 29 of 100 images; algorithm1 in
+``scripts/bench_mission.py`` stopped at 0.69–0.81 geometric coverage where the static orbit
+reaches 0.83).
+
+What a photogrammetrist asks of a region is that its surface has been photographed well enough
+to triangulate it. This module measures that on the object's **visible hull** — the object's box
+(the operator's measurement, else the cloud's extent) about C_obj, sampled on a grid with outward
+normals — independent of how many points the live SfM has triangulated so far:
+
+* the samples of region k are the hull points in region k's azimuth sector that face its orbit
+  arc (the visibility rule of :mod:`~n3dr.planning.coverage`, every ring): what could be seen
+  from there;
+* a sample is **seen** when at least ``min_cameras`` registered cameras face it within
+  ``max_incidence_deg`` (the angle between its normal and the ray to the camera), their rays
+  spread at least ``min_spread_deg`` (triangulable; the same spread as the evaluation's
+  geometric coverage, :func:`n3dr.mission.metrics.geometric_coverage`), and at least
+  ``own_cameras`` of them lie in region k's own sector (azimuth about C_obj): a region whose own
+  arc was never flown is not seen, however much of it the neighbours saw at grazing angles;
+* f_k = seen samples / samples of region k (1 where the region has no samples).
+
+Algorithm 1 then terminates when every S_k ≥ τ_k *and* every f_k ≥ ``planning.view_min_fraction``;
+the worst region (smallest min(S_k/τ_k, f_k/f_min)) is flown first.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from n3dr.planning.coverage import (
+    OrbitGeometry,
+    azimuths,
+    box_surface_samples,
+    region_of_azimuth,
+    visibility,
+)
+
+
+@dataclass(frozen=True)
+class ViewCoverage:
+    """Per region: the seen fraction of its hull samples.
+
+    Attributes:
+        fraction: (R,) f_k in [0, 1] (1 where a region has no hull samples).
+        samples: (R,) hull samples of each region. seen: (R,) of them seen.
+    """
+
+    fraction: np.ndarray
+    samples: np.ndarray
+    seen: np.ndarray
+
+
+def ray_spread_deg(rays: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(N,) spread of the masked unit rays ``rays`` (K, N, 3) per point (``mask`` (K, N) bool), degrees.
+
+    The ray farthest from the mean ray, then the largest angle from it to another ray: a lower
+    bound of the largest pairwise angle, exact for rays in a plane (the definition of
+    :func:`n3dr.mission.metrics.geometric_coverage`). 0 where fewer than two rays are masked.
+    """
+    mean = (rays * mask[..., None]).sum(axis=0)
+    mean /= np.maximum(np.linalg.norm(mean, axis=1, keepdims=True), 1e-12)
+    dev = np.where(mask, np.einsum("kij,ij->ki", rays, mean), 2.0)
+    far = rays[np.argmin(dev, axis=0), np.arange(rays.shape[1])]
+    cos = np.where(mask, np.einsum("kij,ij->ki", rays, far), 1.0)
+    return np.degrees(np.arccos(np.clip(cos.min(axis=0), -1.0, 1.0)))
+
+
+def seen_mask(points_m: np.ndarray, normals: np.ndarray, own_region: np.ndarray, camera_centers_m: np.ndarray,
+              camera_region: np.ndarray, *, max_incidence_deg: float, min_cameras: int, own_cameras: int,
+              min_spread_deg: float, chunk: int = 1024) -> np.ndarray:
+    """(N,) bool: each surface point (N, 3) with normal (N, 3) is seen (rule of the module docstring).
+
+    ``own_region`` (N,) is the region of each point, ``camera_region`` (M,) that of each camera
+    centre (M, 3).
+    """
+    p = np.asarray(points_m, dtype=float)
+    n = np.asarray(normals, dtype=float)
+    cams = np.asarray(camera_centers_m, dtype=float).reshape(-1, 3)
+    out = np.zeros(len(p), dtype=bool)
+    if len(cams) < max(min_cameras, own_cameras) or len(p) == 0:
+        return out
+    cos_max = np.cos(np.deg2rad(max_incidence_deg))
+    for s in range(0, len(p), chunk):
+        pp, nn, rr = p[s : s + chunk], n[s : s + chunk], own_region[s : s + chunk]
+        rays = cams[:, None, :] - pp[None, :, :]  # (M, n, 3)
+        rays /= np.linalg.norm(rays, axis=2, keepdims=True) + 1e-12
+        facing = np.einsum("kij,ij->ki", rays, nn) > cos_max  # (M, n)
+        own = (facing & (camera_region[:, None] == rr[None, :])).sum(axis=0)
+        ok = (facing.sum(axis=0) >= min_cameras) & (own >= own_cameras)
+        if ok.any():
+            ok &= ray_spread_deg(rays, facing) >= min_spread_deg
+        out[s : s + chunk] = ok
+    return out
+
+
+def hull_view_coverage(box_center_m: np.ndarray, half_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry,
+                       camera_centers_m: np.ndarray, *, visible_incidence_deg: float, max_incidence_deg: float,
+                       min_cameras: int, own_cameras: int, min_spread_deg: float, spacing_m: float = 0.015,
+                       max_points: int = 4000) -> ViewCoverage:
+    """f_k of every region on the box hull ``box_center_m ± half_m`` (module docstring).
+
+    ``visible_incidence_deg`` is the visibility rule's limit (which hull samples region k's arc
+    could see: ``planning.max_incidence_deg``), ``max_incidence_deg`` the limit for a camera to
+    count as having seen a sample.
+    """
+    c = np.asarray(centroid_m, dtype=float)
+    p, n, _ = box_surface_samples(np.asarray(box_center_m, dtype=float), np.asarray(half_m, dtype=float),
+                                  spacing_m, max_points)
+    vis = visibility(p, n, c, geom, visible_incidence_deg)  # (R, N): sample j belongs to region k's arc
+    region = np.argmax(vis, axis=0)
+    any_vis = vis.any(axis=0)
+    p, n, region = p[any_vis], n[any_vis], region[any_vis]
+    cams = np.asarray(camera_centers_m, dtype=float).reshape(-1, 3)
+    cams = cams[np.isfinite(cams).all(axis=1)]
+    cam_region = region_of_azimuth(azimuths(cams, c), geom.regions, geom.offset_rad) if len(cams) else np.zeros(0, int)
+    ok = seen_mask(p, n, region, cams, cam_region, max_incidence_deg=max_incidence_deg, min_cameras=min_cameras,
+                   own_cameras=own_cameras, min_spread_deg=min_spread_deg)
+    samples = np.bincount(region, minlength=geom.regions)
+    seen = np.bincount(region[ok], minlength=geom.regions)
+    frac = np.where(samples > 0, seen / np.maximum(samples, 1), 1.0)
+    return ViewCoverage(fraction=frac, samples=samples, seen=seen)

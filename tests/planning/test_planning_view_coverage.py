@@ -1,0 +1,102 @@
+"""The view half of the stop rule: a region is covered only when its visible hull has been seen
+from its own arc (``n3dr/planning/view_coverage.py``). Synthetic: an SfM stand-in on a cylinder,
+noisy points, normals estimated by the planner, registered cameras placed by hand."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from n3dr.planning import synthetic as syn
+from n3dr.planning.coverage import CoverageInput, OrbitGeometry
+from n3dr.planning.policies import decide, opposing_starts
+from n3dr.planning.view_coverage import hull_view_coverage, ray_spread_deg, seen_mask
+
+GEOM = {"mission__regions": 4, "mission__orbit_radius_m": 1.0, "mission__altitude_m": 0.3,
+        "mission__object_centroid_m": [0.0, 0.0, 0.2]}
+
+
+@pytest.fixture(scope="module")
+def surface():
+    return syn.object_surface(12000, seed=3)
+
+
+def _cams(az_from: float, az_to: float, n: int, z_m: float = 0.3) -> np.ndarray:
+    a = np.linspace(az_from, az_to, n)
+    return np.stack([np.cos(a), np.sin(a), np.full(n, z_m)], axis=1)
+
+
+def _sfm(surface, cams: np.ndarray, seed: int) -> np.ndarray:
+    """What an SfM run of ``cams`` triangulates: points ≥ 2 cameras see within 70°, 30 % of them, 3 mm noise."""
+    pts, nrm = surface
+    rng = np.random.default_rng(seed)
+    sel = syn.observed_points(pts, nrm, cams, max_incidence_deg=70.0) & (rng.random(len(pts)) < 0.3)
+    return pts[sel] + rng.normal(0.0, 0.003, (int(sel.sum()), 3))
+
+
+def test_seen_needs_enough_facing_cameras_of_its_own_region_with_spread() -> None:
+    p, n = np.array([[0.1, 0.0, 0.0]]), np.array([[1.0, 0.0, 0.0]])  # faces +x, region 0 of 4 (azimuth 0 ... 90 deg)
+    kw = {"max_incidence_deg": 70.0, "min_cameras": 3, "own_cameras": 2, "min_spread_deg": 5.0}
+    own = np.zeros(1, int)
+
+    def seen(cams: np.ndarray, regions: list[int]) -> bool:
+        return bool(seen_mask(p, n, own, cams, np.array(regions), **kw)[0])
+
+    fan = np.array([[1.0, 0.05, 0.0], [1.0, 0.2, 0.0], [1.0, 0.4, 0.0]])  # rays 3 ... 24 deg off the normal
+    assert seen(fan, [0, 0, 0])
+    assert seen(fan, [0, 0, 3])  # two own cameras are enough
+    assert not seen(fan, [0, 3, 3])  # one own camera: the neighbours' views alone do not cover it
+    assert not seen(fan[:2], [0, 0])  # two cameras < 3
+    assert not seen(np.repeat(fan[:1], 3, axis=0), [0, 0, 0])  # no ray spread: not triangulable
+    grazing = np.array([[0.1 + np.cos(a), np.sin(a), 0.0] for a in np.deg2rad([72.0, 75.0, 78.0])])
+    assert not seen(grazing, [0, 0, 0])  # beyond 70 deg of the normal
+    # spread: the rays to (1, 0.05) and (1, 0.4) from (0.1, 0) differ by atan(0.4/0.9) - atan(0.05/0.9) = 20.8 deg
+    rays = fan[:, None, :] - p[None]
+    rays /= np.linalg.norm(rays, axis=2, keepdims=True)
+    assert ray_spread_deg(rays, np.ones((3, 1), bool))[0] == pytest.approx(20.8, abs=0.1)
+
+
+@pytest.mark.parametrize("regions", [2, 4, 8])
+def test_a_complete_orbit_sees_every_region_and_a_half_orbit_exactly_its_own(regions) -> None:
+    g = OrbitGeometry(center_m=(0.0, 0.0, 0.2), radius_m=1.0, altitude_m=0.3, delta_z_m=0.1, regions=regions, slices=24)
+    kw = {"visible_incidence_deg": 80.0, "max_incidence_deg": 70.0, "min_cameras": 3, "own_cameras": 2, "min_spread_deg": 5.0}
+    c, half = np.array([0.0, 0.0, 0.2]), np.array([0.15, 0.15, 0.2])
+    full = hull_view_coverage(c, half, c, g, np.concatenate([_cams(0, 2 * np.pi, 60), _cams(0.05, 2 * np.pi + 0.05, 60, 0.4)]), **kw)
+    assert full.fraction.min() == 1.0 and full.samples.min() > 100, (full.fraction, full.samples)
+    half_orbit = hull_view_coverage(c, half, c, g, _cams(0.01, np.pi - 0.01, 40), **kw)
+    first, second = half_orbit.fraction[: regions // 2], half_orbit.fraction[regions // 2 :]
+    assert first.min() >= 0.95 and second.max() == 0.0, half_orbit.fraction
+
+
+def test_a_quadrant_its_neighbours_saw_obliquely_is_not_covered(make_settings, surface) -> None:
+    """Regions 0-2 flown densely; region 3 only crossed at its two ends (one camera just inside
+    each edge, in transit). Its surface is triangulated from the neighbours' oblique views and
+    the density rule alone (S_3 ≥ τ_3) calls it covered; the view rule does not."""
+    cams = np.concatenate([_cams(0.02, 1.5 * np.pi - 0.02, 60), _cams(0.04, 1.5 * np.pi - 0.04, 60, z_m=0.4),
+                           _cams(1.5 * np.pi + 0.03, 1.5 * np.pi + 0.03, 1), _cams(2 * np.pi - 0.03, 2 * np.pi - 0.03, 1)])
+    inp = CoverageInput(_sfm(surface, cams, 11), camera_centers_m=cams)
+    states = opposing_starts(make_settings(**GEOM).geom, 1)
+    density_only = decide(inp, states, make_settings(**GEOM, planning__view_min_fraction=0.0))
+    assert density_only.terminate, [(r.points, r.tau) for r in density_only.regions]
+    assert density_only.regions[3].points >= 1.5 * density_only.regions[3].tau  # not by a hair
+    d = decide(inp, states, make_settings(**GEOM))
+    seen = [r.seen for r in d.regions]
+    assert min(seen[:3]) >= 0.95 and seen[3] < 0.3, seen
+    assert [r.covered for r in d.regions] == [True, True, True, False]
+    assert not d.terminate and d.plans[0].region == 3
+    # three transit images near one end of region 3 see the hull part that faces that end (the +x
+    # side, about half of it), not the rest: still not covered
+    one_end = np.concatenate([cams[:120], _cams(2 * np.pi - 0.15, 2 * np.pi - 0.03, 3)])
+    d_end = decide(CoverageInput(_sfm(surface, one_end, 13), camera_centers_m=one_end), states, make_settings(**GEOM))
+    assert 0.3 < d_end.regions[3].seen < 0.7 and not d_end.regions[3].covered, [r.seen for r in d_end.regions]
+    # flying region 3's arc (12 more images) covers it
+    more = np.concatenate([cams, _cams(1.5 * np.pi + 0.1, 2 * np.pi - 0.1, 12, z_m=0.35)])
+    done = decide(CoverageInput(_sfm(surface, more, 12), camera_centers_m=more), states, make_settings(**GEOM))
+    assert done.terminate and min(r.seen for r in done.regions) >= 0.95, [(r.points, r.tau, r.seen) for r in done.regions]
+
+
+def test_without_cameras_the_view_rule_stays_out_of_the_decision(make_settings, surface) -> None:
+    pts, nrm = surface
+    d = decide(CoverageInput(pts[::4], nrm[::4]), opposing_starts(make_settings(**GEOM).geom, 1), make_settings(**GEOM))
+    assert all(r.seen is None for r in d.regions) and d.terminate == all(r.points >= r.tau for r in d.regions)
+    assert d.to_record()["seen"] is None
