@@ -48,10 +48,10 @@ class PlanningConfig(Section):
         0.95, ge=0.0, le=1.0,
         description="algorithm1 with registered cameras: a region is covered only when this fraction of its visible hull (the object's box) has been seen by enough cameras (planning/view_coverage.py); 0 turns the view rule off.",
     )
-    view_min_cameras: int = Field(3, ge=2, description="View rule: cameras that must face a hull sample within view_max_incidence_deg for it to count as seen.")
-    view_own_cameras: int = Field(2, ge=0, description="View rule: how many of them must lie in the sample's own region (its azimuth sector), so oblique views from neighbouring regions alone do not cover it.")
+    view_min_cameras: int = Field(5, ge=2, description="View rule: cameras that must face a hull sample within view_max_incidence_deg for it to count as seen.")
+    view_own_cameras: int = Field(3, ge=0, description="View rule: how many of them must lie in the sample's own region (its azimuth sector), so oblique views from neighbouring regions alone do not cover it.")
     view_max_incidence_deg: float = Field(70.0, gt=0.0, le=90.0, description="View rule: largest angle between a hull sample's normal and the ray to a camera that counts as having seen it.")
-    view_min_spread_deg: float = Field(5.0, ge=0.0, le=90.0, description="View rule: smallest spread of a seen sample's viewing rays (triangulable), as in the evaluation's geometric coverage.")
+    view_min_spread_deg: float = Field(15.0, ge=0.0, le=90.0, description="View rule: smallest spread of a seen sample's viewing rays (a well-conditioned triangulation; the evaluation's geometric coverage asks 5).")
     min_separation_m: float = Field(0.5, gt=0.0, description="Minimum 3D distance between two UAVs, checked along their sampled paths.")
     max_speed_mps: float = Field(0.3, gt=0.0, le=2.0, description="Speed limit used to time waypoints.")
     max_yaw_rate_radps: float = Field(0.8, gt=0.0, le=10.0, description="Yaw-rate limit used to time waypoints.")

@@ -93,10 +93,10 @@ class PlannerSettings:
     gain_travel_offset_m: float = 0.3
     view_min_fraction: float = 0.0
     """algorithm1: f_k a covered region needs (0: the view rule is off)."""
-    view_min_cameras: int = 3
-    view_own_cameras: int = 2
+    view_min_cameras: int = 5
+    view_own_cameras: int = 3
     view_max_incidence_deg: float = 70.0
-    view_min_spread_deg: float = 5.0
+    view_min_spread_deg: float = 15.0
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
