@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -130,7 +130,9 @@ class MissionDaemon:
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
         )
         self.covered_regions: frozenset[int] = frozenset()
-        """Regions the latest coverage decision has covered (S_k ≥ τ_k and f_k ≥ f_min; none for the gain policy)."""
+        """Regions not to capture in: the latest decision has them covered or photographed (f_k ≥ f_min)."""
+        self.capture_positions: list[tuple[float, float, float]] = []
+        """Where every stored image was taken: the planner's view rule counts these, not the SfM's registrations."""
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)
         self.outcome: str | None = None
@@ -277,6 +279,7 @@ class MissionDaemon:
         return None
 
     def _on_stored(self, fr: StoredFrame) -> None:
+        self.capture_positions.append(tuple(float(v) for v in fr.prior_m))
         try:
             self._stored.put_nowait(fr)
         except asyncio.QueueFull:  # cannot happen: the queue holds the whole budget
@@ -392,7 +395,7 @@ class MissionDaemon:
                 continue
             t0 = time.monotonic()
             try:
-                d = await self.manager.decide_now(inp)
+                d = await self.manager.decide_now(replace(inp, capture_centers_m=_array(self.capture_positions)))
             except PlanningError as e:
                 self.session.journal_event("planning_error", iteration=inp.iteration, error=e.one_line())
                 continue
@@ -411,7 +414,7 @@ class MissionDaemon:
                        ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" for p in d.plans)))
             if self.policy == "static":
                 continue  # the static orbit flies on; the scores are recorded for comparison only
-            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and r.covered)
+            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and (r.covered or r.photographed))
             if d.terminate:
                 self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
                 continue
@@ -597,3 +600,9 @@ def _root_error(e: BaseException) -> BaseException:
 async def _quiet(aw: Any) -> None:
     with contextlib.suppress(Exception):
         await asyncio.wait_for(aw, 5.0)
+
+
+def _array(positions: list[tuple[float, float, float]]) -> Any:
+    import numpy as np
+
+    return np.asarray(positions, dtype=float).reshape(-1, 3)

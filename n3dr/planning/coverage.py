@@ -49,12 +49,17 @@ class CoverageInput:
         camera_centers_m: (M, 3) registered camera centres or None (the gain policy then
             counts every object point as well triangulated).
         iteration: the SfM merge this cloud came from (journalled), or None.
+        capture_centers_m: (C, 3) where every image stored so far was taken (the pose at capture),
+            or None: the view rule (:mod:`~n3dr.planning.view_coverage`) then uses the registered
+            cameras. The live SfM registers a new region's images late; what has been photographed
+            is known when the image is stored.
     """
 
     points_m: np.ndarray
     normals: np.ndarray | None = None
     camera_centers_m: np.ndarray | None = None
     iteration: int | None = None
+    capture_centers_m: np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -184,6 +184,8 @@ class RegionScore:
     """f_k, the seen fraction of the region's visible hull (None: no cameras or the view rule off)."""
     covered: bool = False
     """The policy's verdict for this region (algorithm1: S_k ≥ τ_k and f_k ≥ f_min)."""
+    photographed: bool = False
+    """f_k ≥ f_min: the region's hull has been photographed (it may still wait for the SfM's points)."""
 
 
 @dataclass(frozen=True)
@@ -240,6 +242,7 @@ class CoverageDecision:
             taus=None if self.policy == "gain" else [int(r.tau) for r in self.regions if r.tau is not None],
             seen=None if all(r.seen is None for r in self.regions) else [None if r.seen is None else round(r.seen, 4) for r in self.regions],
             covered=[bool(r.covered) for r in self.regions],
+            photographed=[bool(r.photographed) for r in self.regions],
             counts=dict(self.counts),
             min_separation_m=None if self.min_separation_m is None or not np.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
         )
@@ -294,11 +297,13 @@ def region_scores(prep: PreparedCloud, settings: PlannerSettings,
     return S, tau, stats
 
 
-def view_scores(prep: PreparedCloud, settings: PlannerSettings, camera_centers_m: np.ndarray | None) -> ViewCoverage | None:
+def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInput) -> ViewCoverage | None:
     """f_k of every region (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) on the object's
-    box about C_obj (the orbit plan's size, else the cluster's extent, as for the automatic τ);
-    None without cameras or with ``view_min_fraction`` = 0."""
-    cams = None if camera_centers_m is None else np.asarray(camera_centers_m, dtype=float).reshape(-1, 3)
+    box about C_obj (the orbit plan's size, else the cluster's extent, as for the automatic τ), from
+    the capture positions of ``inp`` when given, else its registered cameras; None without either
+    or with ``view_min_fraction`` = 0."""
+    src = inp.capture_centers_m if inp.capture_centers_m is not None else inp.camera_centers_m
+    cams = None if src is None else np.asarray(src, dtype=float).reshape(-1, 3)
     if settings.view_min_fraction <= 0 or cams is None or not len(cams):
         return None
     c = prep.centroid_m
@@ -377,16 +382,19 @@ def decide(
         scores = cov.fraction
         terminate = bool(scores.min() >= settings.gain_terminate_fraction)
         covered = scores >= settings.gain_terminate_fraction
-        seen = None
+        seen, photographed = None, np.zeros(g.regions, bool)
     else:
         scores = points.astype(float)
-        view = view_scores(prep, settings, inp.camera_centers_m)
+        view = view_scores(prep, settings, inp)
         seen = None if view is None else view.fraction
-        ratio = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)  # 1 = just covered
-        if seen is not None:
-            ratio = np.minimum(ratio, seen / settings.view_min_fraction)
+        ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)  # 1 = just covered
+        ratio = ratio_s if seen is None else np.minimum(ratio_s, seen / settings.view_min_fraction)
         covered = ratio >= 1.0
+        photographed = np.zeros(g.regions, bool) if seen is None else seen >= settings.view_min_fraction
         terminate = bool(covered.all())
+        # worst first: regions still to photograph (by ratio), then those photographed and waiting
+        # for the SfM's points (flying there adds no image), then the covered ones
+        need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s, ratio))
 
     safe: SafePlan | None = None
     if policy == "static":
@@ -398,14 +406,14 @@ def decide(
                 safe = assign(states, ranked_tuples(np.zeros(g.regions), states, g), g, c, settings.limits)
     elif not terminate:
         if policy == "algorithm1":
-            candidates = ranked_tuples(np.round(ratio, 9), states, g)
+            candidates = ranked_tuples(np.round(need, 9), states, g)
         else:
             candidates = _gain_candidates(cov.observable, cov.deficit, states, g, settings.gain_travel_offset_m)
         safe = assign(states, candidates, g, c, settings.limits)
 
     is_gain = policy == "gain"
     regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k], None if is_gain else float(taus[k]),
-                                None if seen is None else float(seen[k]), bool(covered[k]))
+                                None if seen is None else float(seen[k]), bool(covered[k]), bool(photographed[k]))
                     for k in range(g.regions))
     return CoverageDecision(
         policy=policy,

@@ -100,3 +100,23 @@ def test_without_cameras_the_view_rule_stays_out_of_the_decision(make_settings, 
     d = decide(CoverageInput(pts[::4], nrm[::4]), opposing_starts(make_settings(**GEOM).geom, 1), make_settings(**GEOM))
     assert all(r.seen is None for r in d.regions) and d.terminate == all(r.points >= r.tau for r in d.regions)
     assert d.to_record()["seen"] is None
+
+
+def test_capture_positions_say_what_was_photographed_before_the_sfm_registers_it(make_settings, surface) -> None:
+    """The live SfM registers a new region's images late: regions 0-2 registered, region 3 photographed
+    (its images stored) but not registered yet. The view rule counts the capture positions, so
+    region 3 is photographed (no more images are needed there) but not covered until its points
+    arrive; and the UAV is sent to a region still to photograph rather than to wait there."""
+    s = make_settings(**GEOM)
+    registered = np.concatenate([_cams(0.02, np.pi - 0.02, 40), _cams(0.04, np.pi - 0.04, 40, z_m=0.4)])
+    photographed = np.concatenate([registered, _cams(1.5 * np.pi + 0.05, 2 * np.pi - 0.05, 15, z_m=0.35)])
+    cloud = _sfm(surface, registered, 21)
+    states = opposing_starts(s.geom, 1)
+    by_sfm = decide(CoverageInput(cloud, camera_centers_m=registered), states, s)
+    assert [r.photographed for r in by_sfm.regions] == [True, True, False, False]
+    d = decide(CoverageInput(cloud, camera_centers_m=registered, capture_centers_m=photographed), states, s)
+    assert [r.photographed for r in d.regions] == [True, True, False, True], [r.seen for r in d.regions]
+    assert [r.covered for r in d.regions] == [True, True, False, False]  # region 3: no SfM points yet
+    assert d.regions[3].points < d.regions[3].tau
+    assert not d.terminate and d.plans[0].region == 2
+    assert d.to_record()["photographed"] == [True, True, False, True]
