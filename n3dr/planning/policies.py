@@ -95,8 +95,8 @@ class PlannerSettings:
     """algorithm1: f_k a covered region needs (0: the view rule is off)."""
     view_min_cameras: int = 5
     view_own_cameras: int = 3
-    view_max_incidence_deg: float = 70.0
-    view_min_spread_deg: float = 15.0
+    view_max_incidence_deg: float = 55.0
+    view_min_spread_deg: float = 10.0
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
@@ -308,7 +308,6 @@ def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInp
         return None
     c = prep.centroid_m
     return hull_view_coverage(c, _box_half(prep, settings), c, settings.geom, cams,
-                              visible_incidence_deg=settings.max_incidence_deg,
                               max_incidence_deg=settings.view_max_incidence_deg,
                               min_cameras=settings.view_min_cameras, own_cameras=settings.view_own_cameras,
                               min_spread_deg=settings.view_min_spread_deg)

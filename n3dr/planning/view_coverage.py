@@ -14,8 +14,8 @@ to triangulate it. This module measures that on the object's **visible hull** �
 normals — independent of how many points the live SfM has triangulated so far:
 
 * the samples of region k are the hull points in region k's azimuth sector that face its orbit
-  arc (the visibility rule of :mod:`~n3dr.planning.coverage`, every ring): what could be seen
-  from there;
+  arc within ``max_incidence_deg`` (the visibility rule of :mod:`~n3dr.planning.coverage`, every
+  ring): what could be seen well from there;
 * a sample is **seen** when at least ``min_cameras`` registered cameras face it within
   ``max_incidence_deg`` (the angle between its normal and the ray to the camera), their rays
   spread at least ``min_spread_deg`` (triangulable; the same spread as the evaluation's
@@ -101,19 +101,17 @@ def seen_mask(points_m: np.ndarray, normals: np.ndarray, own_region: np.ndarray,
 
 
 def hull_view_coverage(box_center_m: np.ndarray, half_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry,
-                       camera_centers_m: np.ndarray, *, visible_incidence_deg: float, max_incidence_deg: float,
-                       min_cameras: int, own_cameras: int, min_spread_deg: float, spacing_m: float = 0.015,
-                       max_points: int = 4000) -> ViewCoverage:
+                       camera_centers_m: np.ndarray, *, max_incidence_deg: float, min_cameras: int, own_cameras: int,
+                       min_spread_deg: float, spacing_m: float = 0.015, max_points: int = 4000) -> ViewCoverage:
     """f_k of every region on the box hull ``box_center_m ± half_m`` (module docstring).
 
-    ``visible_incidence_deg`` is the visibility rule's limit (which hull samples region k's arc
-    could see: ``planning.max_incidence_deg``), ``max_incidence_deg`` the limit for a camera to
-    count as having seen a sample.
+    ``max_incidence_deg`` bounds both which hull samples region k's arc can see (the denominator)
+    and which cameras count as having seen one, so f_k = 1 is reachable by flying the arc.
     """
     c = np.asarray(centroid_m, dtype=float)
     p, n, _ = box_surface_samples(np.asarray(box_center_m, dtype=float), np.asarray(half_m, dtype=float),
                                   spacing_m, max_points)
-    vis = visibility(p, n, c, geom, visible_incidence_deg)  # (R, N): sample j belongs to region k's arc
+    vis = visibility(p, n, c, geom, max_incidence_deg)  # (R, N): sample j belongs to region k's arc
     region = np.argmax(vis, axis=0)
     any_vis = vis.any(axis=0)
     p, n, region = p[any_vis], n[any_vis], region[any_vis]

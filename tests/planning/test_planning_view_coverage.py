@@ -59,7 +59,7 @@ def test_seen_needs_enough_facing_cameras_of_its_own_region_with_spread() -> Non
 @pytest.mark.parametrize("regions", [2, 4, 8])
 def test_a_complete_orbit_sees_every_region_and_a_half_orbit_exactly_its_own(regions) -> None:
     g = OrbitGeometry(center_m=(0.0, 0.0, 0.2), radius_m=1.0, altitude_m=0.3, delta_z_m=0.1, regions=regions, slices=24)
-    kw = {"visible_incidence_deg": 80.0, "max_incidence_deg": 70.0, "min_cameras": 3, "own_cameras": 2, "min_spread_deg": 5.0}
+    kw = {"max_incidence_deg": 55.0, "min_cameras": 5, "own_cameras": 3, "min_spread_deg": 10.0}
     c, half = np.array([0.0, 0.0, 0.2]), np.array([0.15, 0.15, 0.2])
     full = hull_view_coverage(c, half, c, g, np.concatenate([_cams(0, 2 * np.pi, 60), _cams(0.05, 2 * np.pi + 0.05, 60, 0.4)]), **kw)
     assert full.fraction.min() == 1.0 and full.samples.min() > 100, (full.fraction, full.samples)
