@@ -20,6 +20,10 @@ class FlightConfig(Section):
         False,
         description="Dynamic policies: also store images where the latest coverage decision already has the region covered (S_k >= tau_k), e.g. flying through it to the next region; off: those frames are skipped (counted as covered_region), the budget goes to regions still uncovered.",
     )
+    capture_novel_only: bool = Field(
+        True,
+        description="Dynamic policies: skip a scan frame closer than the capture arc (radius x capture_spacing_deg, 3D) to any image already stored (counted as revisit): a slow orbit's way back over its arc adds no new viewpoint.",
+    )
     static_capture_spacing_deg: float | Literal["auto"] = Field(
         "auto",
         description="Static orbit: arc between stored images, or auto: the UAVs' whole orbit (rings x 360 degrees each) spread evenly over the image budget.",

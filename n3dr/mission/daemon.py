@@ -128,6 +128,7 @@ class MissionDaemon:
             radius_m=float(self.orbit.radius_m), section_of=self.section_of, on_stored=self._on_stored,
             capture_latency_s=m.camera.capture_latency_s, center_m=tuple(float(v) for v in self.geom.center_m),
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
+            novel_only=self.policy != "static" and f.capture_novel_only,
         )
         self.covered_regions: frozenset[int] = frozenset()
         """Regions not to capture in: the latest decision has them covered or photographed (f_k ≥ f_min)."""

@@ -64,6 +64,13 @@ def moved_enough(last: tuple[tuple[float, float, float], float] | None, now: tup
     return abs(math.atan2(math.sin(y1 - y0), math.cos(y1 - y0))) >= spacing_rad
 
 
+def revisits(stored_m: list[tuple[float, float, float]], position_m: tuple[float, float, float], radius_m: float,
+             spacing_rad: float) -> bool:
+    """Novel-view rule: true when an image was already stored (any UAV) closer than the capture arc
+    ``radius·spacing`` (3D distance) to ``position_m``; UAVs Δz apart keep their own rings when Δz exceeds it."""
+    return any(math.dist(p, position_m) < radius_m * spacing_rad for p in stored_m)
+
+
 def bootstrap_points(start_azimuth_rad: float, center_m: tuple[float, float, float], radius_m: float, altitude_m: float,
                      offset_m: float) -> list[Waypoint4]:
     """The two front-facing bootstrap poses: on the orbit at the start azimuth, then ``offset_m`` to the side (tangent)."""

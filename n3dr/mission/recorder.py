@@ -5,7 +5,7 @@ arrives at a full queue is *dropped*: counted and journaled (``frame_dropped``) 
 :meth:`FrameRecorder.consume` applies the capture rule to each queued frame: it is *stored* (image
 file, then its ``frames.jsonl`` record with the body pose interpolated at the header's arrival,
 then handed to SfM) or *skipped* for a counted reason (``not_capturing``, ``spacing``, ``budget``,
-``no_pose``, ``covered_region``), journaled as counts (``frames_skipped``) every few seconds and at the end. So every
+``no_pose``, ``covered_region``, ``revisit``), journaled as counts (``frames_skipped``) every few seconds and at the end. So every
 image received is either journaled or counted and journaled with its reason.
 """
 
@@ -24,7 +24,7 @@ import numpy as np
 from n3dr.geometry import CameraIntrinsics, R_to_quat_xyzw, body_to_camera_mount, make_T, rpy_to_R
 from n3dr.link.aideck import CameraFrame, ImageStream
 from n3dr.link.hub import PoseHistory
-from n3dr.mission.geometry import moved_enough, next_capture_position
+from n3dr.mission.geometry import moved_enough, next_capture_position, revisits
 from n3dr.mission.pilot import CAPTURING, Pilot, PilotState
 from n3dr.session import FramePose, Session
 
@@ -66,8 +66,12 @@ class FrameRecorder:
                  section_of: Callable[[tuple[float, float, float]], int],
                  on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0,
                  center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25,
-                 covered: Callable[[tuple[float, float, float]], bool] | None = None) -> None:
+                 covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False) -> None:
         self.session = session
+        self.novel_only = novel_only
+        """Dynamic policies: a scan frame closer than ``radius·spacing`` (3D) to any stored image is
+        skipped (``revisit``): a slow orbit's way back over its arc adds no new viewpoint."""
+        self._stored_m: list[tuple[float, float, float]] = []
         self.covered = covered
         """Dynamic policies: ``covered(position)`` is true where the latest coverage decision has the
         region covered; scan frames there are skipped (``covered_region``)."""
@@ -160,6 +164,8 @@ class FrameRecorder:
             return self._skip(uav, "covered_region")
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
             return self._skip(uav, "spacing")
+        if not forced and self.novel_only and pilot.state == PilotState.SCAN and revisits(self._stored_m, pos, self.radius_m, self.spacing_rad):
+            return self._skip(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()
             if forced:
@@ -190,6 +196,7 @@ class FrameRecorder:
         c.stored += 1
         c.last_stored_mono = time.monotonic()
         self._last[uav] = (pos, yaw)
+        self._stored_m.append(tuple(float(v) for v in pos))
         if forced:
             req[2].set_result(True)  # type: ignore[index]
         if self.reserved >= self.image_budget:

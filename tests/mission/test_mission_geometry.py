@@ -12,6 +12,7 @@ from n3dr.mission.geometry import (
     moved_enough,
     next_capture_position,
     orbit_waypoints,
+    revisits,
     section_of,
     start_azimuth,
     static_spacing_rad,
@@ -49,6 +50,12 @@ def test_capture_rule() -> None:
     assert not moved_enough(((0, 0, 1), 0.0), ((0.1, 0, 1), 0.0), r, sp)
     assert moved_enough(((0, 0, 1), 0.0), ((0.11, 0, 1), 0.0), r, sp)
     assert moved_enough(((0, 0, 1), 0.0), ((0, 0, 1), math.radians(7)), r, sp)  # turned on the spot
+    # novel views only (dynamic policies): a slow orbit's way back passes the images it stored
+    stored = [(1.0, 0.0, 1.0), (math.cos(sp), math.sin(sp), 1.0)]
+    assert revisits(stored, (math.cos(sp / 2), math.sin(sp / 2), 1.0), r, sp)  # between two stored images
+    assert not revisits(stored, (math.cos(2.1 * sp), math.sin(2.1 * sp), 1.0), r, sp)  # just over one arc on (chord): new
+    assert not revisits(stored, (1.0, 0.0, 1.11), r, sp)  # the other UAV's ring, 11 cm above: its own views
+    assert not revisits([], (1.0, 0.0, 1.0), r, sp)
     # two UAVs, one ring, one turn each, 100 images: one every 7.2°
     assert math.degrees(static_spacing_rad(2, 1, 1.0, 100)) == pytest.approx(7.2)
 
