@@ -183,8 +183,7 @@ class MissionDaemon:
         images no merge, so no new plan, would come)."""
         if not self.covered_regions or self.region_of(position_m) not in self.covered_regions:
             return False
-        last = max((c.last_stored_mono or 0.0) for c in self.recorder.counts)
-        return time.monotonic() - last < 3.0
+        return not self.recorder.stalled()
 
     def event(self, text: str) -> None:
         """A line for the dashboard's event log (the journal has the full record)."""

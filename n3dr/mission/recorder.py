@@ -58,6 +58,10 @@ class StoredFrame:
     """The capture rule puts this UAV's next image beyond its section's boundary: the section's last image."""
 
 
+STALL_S = 3.0
+"""Seconds without any stored image after which the dynamic skips (covered region, revisit) are lifted."""
+
+
 class FrameRecorder:
     """See the module docstring. ``section_of(position) -> int`` gives a frame's section."""
 
@@ -70,7 +74,9 @@ class FrameRecorder:
         self.session = session
         self.novel_only = novel_only
         """Dynamic policies: a scan frame closer than ``radius·spacing`` (3D) to any stored image is
-        skipped (``revisit``): a slow orbit's way back over its arc adds no new viewpoint."""
+        skipped (``revisit``): a slow orbit's way back over its arc adds no new viewpoint. Lifted
+        while no UAV stored an image for ``STALL_S`` (the live SfM merges on new images: without
+        them no new plan would come)."""
         self._stored_m: list[tuple[float, float, float]] = []
         self.covered = covered
         """Dynamic policies: ``covered(position)`` is true where the latest coverage decision has the
@@ -99,6 +105,11 @@ class FrameRecorder:
         self.budget_reached = asyncio.Event()
         self.stopping = False
         """Set at the end of the mission: frames arriving after it are ignored (the intake tasks are then cancelled)."""
+
+    def stalled(self) -> bool:
+        """No UAV stored an image for ``STALL_S`` (since the first one)."""
+        last = max((c.last_stored_mono or 0.0) for c in self.counts)
+        return last > 0.0 and time.monotonic() - last >= STALL_S
 
     @property
     def stored_total(self) -> int:
@@ -164,7 +175,8 @@ class FrameRecorder:
             return self._skip(uav, "covered_region")
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
             return self._skip(uav, "spacing")
-        if not forced and self.novel_only and pilot.state == PilotState.SCAN and revisits(self._stored_m, pos, self.radius_m, self.spacing_rad):
+        if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
+                and revisits(self._stored_m, pos, self.radius_m, self.spacing_rad):
             return self._skip(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()

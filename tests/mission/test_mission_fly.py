@@ -141,6 +141,7 @@ def test_dynamic_two_uav_mission_terminates_by_coverage_before_its_budget(sessio
     assert len(frames) < 120  # terminated by coverage, not by the budget
     decisions = [e for e in events if e["event"] == "coverage_decision"]
     assert decisions[-1]["terminate"] and min(decisions[-1]["scores"]) >= 40
+    assert min(decisions[-1]["seen"]) >= 0.95, decisions[-1]  # every region photographed from its own arc (view rule)
     moving = [d for d in decisions if not d["terminate"]]
     assert moving and all(len({p["region"] for p in d["plans"]}) == len(d["plans"]) == 2 for d in moving)  # distinct regions
     cov = read_jsonl(session / "coverage.jsonl").records
@@ -158,4 +159,6 @@ def test_dynamic_two_uav_mission_terminates_by_coverage_before_its_budget(sessio
     # the 3 s no-image valve may let a few through
     skipped = sum(c["skipped"].get("covered_region", 0) for c in summary["images"])
     assert skipped > 0, summary["images"]
+    # a slow orbit's way back does not photograph the same positions again
+    assert sum(c["skipped"].get("revisit", 0) for c in summary["images"]) > 0, summary["images"]
     print("covered_region skips", skipped, "stored", len(frames))
