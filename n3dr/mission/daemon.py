@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -128,9 +128,12 @@ class MissionDaemon:
             radius_m=float(self.orbit.radius_m), section_of=self.section_of, on_stored=self._on_stored,
             capture_latency_s=m.camera.capture_latency_s, center_m=tuple(float(v) for v in self.geom.center_m),
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
+            novel_only=self.policy != "static" and f.capture_novel_only,
         )
         self.covered_regions: frozenset[int] = frozenset()
-        """Regions the latest coverage decision has covered (S_k ≥ τ_k; none for the gain policy)."""
+        """Regions not to capture in: the latest decision has them covered or photographed (f_k ≥ f_min)."""
+        self.capture_positions: list[tuple[float, float, float]] = []
+        """Where every stored image was taken: the planner's view rule counts these, not the SfM's registrations."""
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)
         self.outcome: str | None = None
@@ -180,8 +183,7 @@ class MissionDaemon:
         images no merge, so no new plan, would come)."""
         if not self.covered_regions or self.region_of(position_m) not in self.covered_regions:
             return False
-        last = max((c.last_stored_mono or 0.0) for c in self.recorder.counts)
-        return time.monotonic() - last < 3.0
+        return not self.recorder.stalled()
 
     def event(self, text: str) -> None:
         """A line for the dashboard's event log (the journal has the full record)."""
@@ -277,6 +279,7 @@ class MissionDaemon:
         return None
 
     def _on_stored(self, fr: StoredFrame) -> None:
+        self.capture_positions.append(tuple(float(v) for v in fr.prior_m))
         try:
             self._stored.put_nowait(fr)
         except asyncio.QueueFull:  # cannot happen: the queue holds the whole budget
@@ -392,7 +395,7 @@ class MissionDaemon:
                 continue
             t0 = time.monotonic()
             try:
-                d = await self.manager.decide_now(inp)
+                d = await self.manager.decide_now(replace(inp, capture_centers_m=_array(self.capture_positions)))
             except PlanningError as e:
                 self.session.journal_event("planning_error", iteration=inp.iteration, error=e.one_line())
                 continue
@@ -401,18 +404,19 @@ class MissionDaemon:
             self.last_decision = d
             rec = {"iteration": d.iteration, "terminate": d.terminate, "policy": d.policy,
                    "scores": [round(r.score, 4) for r in d.regions], "taus": [r.tau for r in d.regions],
+                   "seen": [None if r.seen is None else round(r.seen, 3) for r in d.regions],
                    "plans": [{"uav": p.uav, "region": p.region, "goal_m": [round(v, 3) for v in p.position_m],
                               "yaw_rad": round(p.yaw_rad, 3)} for p in d.plans],
                    "planning_s": round(time.monotonic() - t0, 3), "loop_latency_s": round(lat, 3)}
             self.decisions.append(rec)
             self.session.journal_event("coverage_decision", **rec)
-            self.event(f"coverage: S={rec['scores']} τ={rec['taus']} → " +
+            self.event(f"coverage: S={rec['scores']} τ={rec['taus']} seen={rec['seen']} → " +
                        ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" for p in d.plans)))
             if self.policy == "static":
                 continue  # the static orbit flies on; the scores are recorded for comparison only
-            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and r.score >= r.tau)
+            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and (r.covered or r.photographed))
             if d.terminate:
-                self.finish("covered", f"every region covered (min S_k ≥ τ) at merge {d.iteration}")
+                self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
                 continue
             for plan in d.plans:
                 if self.pilots[plan.uav].state == PilotState.SCAN:
@@ -596,3 +600,9 @@ def _root_error(e: BaseException) -> BaseException:
 async def _quiet(aw: Any) -> None:
     with contextlib.suppress(Exception):
         await asyncio.wait_for(aw, 5.0)
+
+
+def _array(positions: list[tuple[float, float, float]]) -> Any:
+    import numpy as np
+
+    return np.asarray(positions, dtype=float).reshape(-1, 3)
