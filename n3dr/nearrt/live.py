@@ -77,6 +77,8 @@ class LiveModel:
         self._resolved_at = 0
         self._resolved_reg = 0
         """Images in the database / registered at the last re-solve (a re-solve waits for growth)."""
+        self.resolve_rejected = ""
+        """Why the last from-scratch re-solve was not adopted ("" when it was, or none ran)."""
         self._requeued_at = 0
         self._auto_init_at = 0
         self._merges = 0
@@ -513,7 +515,14 @@ class LiveModel:
         return None
 
     def resolve_from_scratch(self) -> float:
-        """Replace the live model by a from-scratch incremental mapping of the whole database."""
+        """Replace the live model by a from-scratch incremental mapping of the whole database.
+
+        The result replaces the live model only when it registers at least as many images and,
+        with position priors, is not itself off them beyond the broken-model threshold
+        (:meth:`_off_priors`): a re-solve that deformed (measured: 8.8 cm off OptiTrack priors
+        after "only 7 of 25 images registered") would only break fusion and be re-solved again;
+        ``self.resolve_rejected`` then says why the live model was kept."""
+        self.resolve_rejected = ""
         out = self.work_dir / "scratch"
         shutil.rmtree(out, ignore_errors=True)
         refine = (not self._known_intrinsics) or self.cfg.refine_known_intrinsics
@@ -522,6 +531,8 @@ class LiveModel:
             self.db_path, self.image_root, out, self.cfg, refine_intrinsics=refine, use_priors=bool(self.prior_of)
         )
         if rec is not None and rec.num_reg_images() >= max(3, self._num_reg()):
+            self.resolve_rejected = self._off_priors(rec)
+        if rec is not None and rec.num_reg_images() >= max(3, self._num_reg()) and not self.resolve_rejected:
             self.rec = rec
             self._generation += 1
             reg = set(rec.reg_image_ids())
@@ -529,6 +540,16 @@ class LiveModel:
             self._global_num_reg = rec.num_reg_images()
         self._resolved_reg = self._num_reg()
         return dt
+
+    def _off_priors(self, rec: Any) -> str:
+        """Why a re-solved ``rec`` is off its position priors (Sim3-aligned in place), or ""."""
+        if not self.prior_of:
+            return ""
+        _, err = align_to_priors(rec, self.prior_of, self.cfg.prior_std_m)
+        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
+        if err is None or err <= limit:
+            return ""
+        return f"re-solved model {err:.2f} m off its priors > {limit:.2f} m: kept the live model"
 
     def merge(self, iteration: int, out_dir: str) -> MergeReport:
         """Align, check, (re-solve if broken), and write ``out_dir`` for this merge."""
@@ -551,6 +572,8 @@ class LiveModel:
         if reason is not None:
             self.resolve_from_scratch()
             resolved = True
+            if self.resolve_rejected:
+                reason = f"{reason}; {self.resolve_rejected}"
             frame, err = self._align()
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
