@@ -144,7 +144,8 @@ def sphere_exit_points(o: Tensor, d: Tensor, radius: float) -> Tensor:
     """Where rays leave the sphere ‖x‖ = radius about the origin: (R, 3) from origins o (R, 3), unit d (R, 3).
 
     The larger root of ‖o + t d‖ = radius; for an origin outside the sphere whose ray misses it the
-    discriminant is clamped to zero (the point of closest approach, scaled onto the sphere).
+    discriminant is clamped to zero, giving the ray's point of closest approach to the centre (off
+    the sphere; the shells lie beyond the cameras, so this does not arise in training).
     """
     b = (o * d).sum(-1)
     c = (o * o).sum(-1) - radius * radius
@@ -182,4 +183,3 @@ class ShellBackground(nn.Module):
             u = (sphere_exit_points(o, d, r) / r + 1.0) * 0.5  # on the sphere → inside [0, 1]^3
             feats.append(enc(u.clamp(0.0, 1.0)))
         return torch.sigmoid(self.mlp(torch.cat(feats, dim=-1)))
-
