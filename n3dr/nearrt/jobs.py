@@ -179,6 +179,9 @@ class MergeReport:
     """Model points inside the object's box (-1: no box given)."""
     object_points: int = -1
     """Points in ``points.ply`` (the object's tracks when the images had ROIs; -1: no model)."""
+    resolve_requested: bool = False
+    """The model counts as broken (``reason``) and no re-solve is running: the pipeline starts
+    one in the refiner process (:mod:`~n3dr.nearrt.resolve`); this merge did not wait for it."""
 
 
 @dataclass(frozen=True)
@@ -197,4 +200,24 @@ class RefineResult:
     num_reg: int
     mean_reproj_error_before_px: float
     mean_reproj_error_after_px: float
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class ResolveJob:
+    """Solve the database copy ``db_path`` from scratch into ``out_dir`` (the refiner process)."""
+
+    db_path: str
+    image_root: str
+    out_dir: str
+    cfg_json: dict[str, Any]
+    refine_intrinsics: bool
+    use_priors: bool
+
+
+@dataclass(frozen=True)
+class ResolveResult:
+    model_dir: str | None
+    """The largest model (COLMAP binary), None when nothing could be solved."""
+    num_reg: int
     elapsed_s: float

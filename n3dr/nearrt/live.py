@@ -4,7 +4,8 @@
 priors into the database, registers new images (PnP, triangulation, local BA), bootstraps
 from the two offset front images (or any wide verified pair), aligns the model to the UAV
 positions at every merge (:mod:`~n3dr.nearrt.align`), adopts the refiner's BA results
-(:mod:`~n3dr.nearrt.refine`), re-solves from scratch only when the model breaks, and writes
+(:mod:`~n3dr.nearrt.refine`), asks for a re-solve from scratch when the model breaks and adopts
+it if it fits (:mod:`~n3dr.nearrt.resolve`; solved off the owner), and writes
 each merge (``model/``, ``points.ply``, ``cameras.json``). :func:`owner_init` and
 :func:`owner_call` are the owner process's entry points.
 """
@@ -25,19 +26,16 @@ import numpy as np
 import pycolmap
 
 from n3dr.nearrt.align import align_to_priors
-from n3dr.nearrt.colmap import (
-    camera_from_spec,
-    pipeline_options,
-    solve_from_scratch,
-    write_model_outputs,
-)
+from n3dr.nearrt.bootstrap import BootstrapMixin
+from n3dr.nearrt.colmap import camera_from_spec, pipeline_options, write_model_outputs
 from n3dr.nearrt.config import SfmConfig
 from n3dr.nearrt.features import load_features, load_in_roi
 from n3dr.nearrt.jobs import CameraSpec, ImageItem, MergeReport, RegisterReport
 from n3dr.nearrt.objectcloud import ObjectCloud, model_points, object_cloud
+from n3dr.nearrt.resolve import ResolveMixin
 
 
-class LiveModel:
+class LiveModel(BootstrapMixin, ResolveMixin):
     """The single owner of the COLMAP database and of the live reconstruction.
 
     All state needed to resume is on disk under ``work_dir``: ``database.db``,
@@ -74,11 +72,7 @@ class LiveModel:
         self._cache: Any | None = None
         self._cache_dirty = True
         self._global_num_reg = 0
-        self._resolved_at = 0
-        self._resolved_reg = 0
-        """Images in the database / registered at the last re-solve (a re-solve waits for growth)."""
-        self.resolve_rejected = ""
-        """Why the last from-scratch re-solve was not adopted ("" when it was, or none ran)."""
+        self._init_resolve()
         self._requeued_at = 0
         self._auto_init_at = 0
         self._merges = 0
@@ -242,120 +236,6 @@ class LiveModel:
             self._cache_dirty = False
         return pycolmap.IncrementalMapper(self._cache)
 
-    def _preferred_pair(self) -> tuple[int, int] | None:
-        """The first ("front") images of the two UAVs, when two UAVs have images."""
-        firsts: dict[int, int] = {}
-        for name in self.order:
-            u = self.uav_of.get(name, 0)
-            if u not in firsts and self.id_of[name] in self.pending and self.id_of[name] in self.ready:
-                firsts[u] = self.id_of[name]
-        if len(firsts) >= 2:
-            a, b = sorted(firsts)[:2]
-            return firsts[a], firsts[b]
-        return None
-
-    def _bootstrap(self, mapper: Any, opts: Any) -> bool:
-        mopts = opts.get_mapper()
-        rec = pycolmap.Reconstruction()
-        mapper.begin_reconstruction(rec)
-        init = None
-        pair = self._preferred_pair()
-        if pair is not None and all(self._cache.exists_image(i) for i in pair):
-            mopts.init_min_tri_angle = float(self.cfg.init_min_tri_angle_deg)
-            try:  # the two front images may not overlap (UAVs starting apart): fall back
-                rel = mapper.estimate_initial_two_view_geometry(mopts, pair[0], pair[1])
-            except (IndexError, KeyError, ValueError, RuntimeError):
-                rel = None
-            if rel is not None:
-                init = (pair, rel)
-        mopts.init_min_tri_angle = float(self.cfg.init_auto_min_tri_angle_deg)
-        if init is None:
-            init = self._first_image_pair(mapper, mopts)
-        n_ready = len([i for i in self.pending if i in self.ready])
-        if init is None and n_ready >= 2 * max(self._auto_init_at, 4):
-            # COLMAP's exhaustive search tries many pairs: only as the images double
-            self._auto_init_at = n_ready
-            found = mapper.find_initial_image_pair(mopts, -1, -1)
-            if found is not None:
-                init = found
-        if init is None:
-            mapper.end_reconstruction(True)
-            return False
-        (i1, i2), rel = init
-        mapper.register_initial_image_pair(mopts, i1, i2, rel)
-        tri = opts.get_triangulation()
-        mapper.triangulate_image(tri, i1)
-        mapper.triangulate_image(tri, i2)
-        mapper.adjust_global_bundle(mopts, opts.get_global_bundle_adjustment())
-        mapper.filter_points(mopts)
-        mapper.filter_frames(mopts)
-        if rec.num_reg_images() == 0 or rec.num_points3D() == 0:
-            mapper.end_reconstruction(True)
-            return False
-        for i in (i1, i2):
-            self.pending.pop(i, None)
-            rec.extract_colors_for_image(i, str(self.image_root))
-        self.rec = rec
-        self._generation += 1
-        return True
-
-    def _pair_candidates(self) -> list[tuple[int, int]]:
-        """Verified pairs of waiting images that could start the model, widest baseline first.
-
-        Baseline: the distance of the two position priors when both have one, else the
-        gap in capture order. Pairs already tried (at every angle) are left out.
-        """
-        cache = self._cache
-        waiting = {i for i in self.pending if i in self.ready and cache.exists_image(i)}
-        index = {self.id_of[n]: k for k, n in enumerate(self.order)}
-        name_of = {i: n for n, i in self.id_of.items()}
-        out = []
-        for (a, b), n_inl in self._pair_inliers.items():
-            if a not in waiting or b not in waiting or n_inl < self.cfg.init_min_num_inliers:
-                continue
-            if (a, b) in self._init_tried:
-                continue
-            pa, pb = self.prior_of.get(name_of[a]), self.prior_of.get(name_of[b])
-            base = float(np.linalg.norm(pa - pb)) if pa is not None and pb is not None else 0.0
-            out.append((base, abs(index.get(a, 0) - index.get(b, 0)), (a, b)))
-        out.sort(key=lambda t: (t[0], t[1]), reverse=True)
-        return [p for _, _, p in out]
-
-    def _first_image_pair(self, mapper: Any, mopts: Any) -> tuple[tuple[int, int], Any] | None:
-        """A verified pair of waiting images with a wide enough triangulation angle.
-
-        The widest pairs first, two of them at ``init_auto_min_tri_angle_deg``, then up to
-        ``init_max_attempts`` in all at ``init_min_tri_angle_deg``: in the virtual lab's
-        orbit the background makes the median triangulation angle of even a 20-degree
-        pair small, so only the lower bar passes there, 12-26 images into the capture,
-        instead of no model until the first merge's from-scratch solve. A pair is tried
-        once per bar.
-        """
-        tries = 0
-        # the higher bar gets 2 of the attempts (the widest pairs), the lower bar the rest:
-        # new verified pairs arrive with every image, and trying each at both bars in
-        # turn left the lower one starved (500-image orbit: no model after 68 images)
-        bars = ((self.cfg.init_auto_min_tri_angle_deg, 2), (self.cfg.init_min_tri_angle_deg, self.cfg.init_max_attempts))
-        for angle, budget in bars:
-            mopts.init_min_tri_angle = float(angle)
-            for pair in self._pair_candidates():
-                if tries >= budget:
-                    break
-                key = (pair, angle)
-                if key in self._init_tried_angle:
-                    continue
-                self._init_tried_angle.add(key)
-                if angle == self.cfg.init_min_tri_angle_deg:
-                    self._init_tried.add(pair)
-                tries += 1
-                try:
-                    rel = mapper.estimate_initial_two_view_geometry(mopts, pair[0], pair[1])
-                except (IndexError, KeyError, ValueError, RuntimeError):
-                    rel = None
-                if rel is not None:
-                    return pair, rel
-        return None
-
     def register(self, budget_s: float | None = None) -> RegisterReport:
         """Register every pending image that can be: PnP, triangulation, local BA.
 
@@ -494,65 +374,9 @@ class LiveModel:
         self._sims_since_snapshot.append(sim)
         return "priors", err
 
-    def _broken(self, prior_err: float | None) -> str | None:
-        """Why the live model counts as broken (so a from-scratch solve may help), or None.
-
-        A re-solve for too few registered images is only tried again once the database has
-        grown by half since the last one (images that a full solve could not register either
-        are not a reason to loop); one for a model off its priors once the *registered* images
-        have grown by half (a model that registered well and then deformed — observed on two
-        rings, every camera 12–15 cm off its OptiTrack prior, after a backlog re-solve had
-        been spent on the first merge).
-        """
-        n_in = len(self.id_of)
-        grown_db = self._resolved_at == 0 or n_in >= 1.5 * self._resolved_at
-        grown_reg = self._resolved_at == 0 or self._num_reg() >= 1.5 * max(self._resolved_reg, 1)
-        if grown_db and n_in >= 12 and self._num_reg() < self.cfg.break_min_registered_ratio * n_in:
-            return f"only {self._num_reg()} of {n_in} images registered"
-        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
-        if (grown_db or grown_reg) and prior_err is not None and prior_err > limit:
-            return f"median camera-to-prior distance {prior_err:.2f} m > {limit:.2f} m"
-        return None
-
-    def resolve_from_scratch(self) -> float:
-        """Replace the live model by a from-scratch incremental mapping of the whole database.
-
-        The result replaces the live model only when it registers at least as many images and,
-        with position priors, is not itself off them beyond the broken-model threshold
-        (:meth:`_off_priors`): a re-solve that deformed (measured: 8.8 cm off OptiTrack priors
-        after "only 7 of 25 images registered") would only break fusion and be re-solved again;
-        ``self.resolve_rejected`` then says why the live model was kept."""
-        self.resolve_rejected = ""
-        out = self.work_dir / "scratch"
-        shutil.rmtree(out, ignore_errors=True)
-        refine = (not self._known_intrinsics) or self.cfg.refine_known_intrinsics
-        self._resolved_at = len(self.id_of)
-        rec, dt = solve_from_scratch(
-            self.db_path, self.image_root, out, self.cfg, refine_intrinsics=refine, use_priors=bool(self.prior_of)
-        )
-        if rec is not None and rec.num_reg_images() >= max(3, self._num_reg()):
-            self.resolve_rejected = self._off_priors(rec)
-        if rec is not None and rec.num_reg_images() >= max(3, self._num_reg()) and not self.resolve_rejected:
-            self.rec = rec
-            self._generation += 1
-            reg = set(rec.reg_image_ids())
-            self.pending = {i: 0 for i in self.id_of.values() if i not in reg and i not in self.given_up}
-            self._global_num_reg = rec.num_reg_images()
-        self._resolved_reg = self._num_reg()
-        return dt
-
-    def _off_priors(self, rec: Any) -> str:
-        """Why a re-solved ``rec`` is off its position priors (Sim3-aligned in place), or ""."""
-        if not self.prior_of:
-            return ""
-        _, err = align_to_priors(rec, self.prior_of, self.cfg.prior_std_m)
-        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
-        if err is None or err <= limit:
-            return ""
-        return f"re-solved model {err:.2f} m off its priors > {limit:.2f} m: kept the live model"
-
     def merge(self, iteration: int, out_dir: str) -> MergeReport:
-        """Align, check, (re-solve if broken), and write ``out_dir`` for this merge."""
+        """Align, check (a broken model: ask for a re-solve, ``MergeReport.resolve_requested``), and
+        write ``out_dir`` for this merge."""
         t0 = time.perf_counter()
         self._merges += 1
         for i in self.given_up:  # the model has grown since: give them another chance
@@ -565,16 +389,11 @@ class LiveModel:
         ):
             self.refine_global()  # a small model: tens of ms, so the merge writes it adjusted
         frame, err = self._align()
-        reason = self._broken(err) if self.rec is not None else (
-            f"no model after {len(self.id_of)} images" if len(self.id_of) >= 12 else None
-        )
-        resolved = False
-        if reason is not None:
-            self.resolve_from_scratch()
-            resolved = True
-            if self.resolve_rejected:
-                reason = f"{reason}; {self.resolve_rejected}"
-            frame, err = self._align()
+        reason = self._break_reason(err)
+        requested = False
+        if reason is not None and iteration >= 0:  # solved in the refiner process (:mod:`~n3dr.nearrt.resolve`)
+            reason, requested = self._request_resolve(reason)
+        reason, resolved = self._take_resolve_outcome(reason or "")
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         reg_names: tuple[str, ...] = ()
@@ -593,10 +412,16 @@ class LiveModel:
         mre = float(self.rec.compute_mean_reprojection_error()) if n_pts else float("nan")
         return MergeReport(
             iteration, str(out), len(self.id_of), self._num_reg(), n_pts, mre, frame, err, resolved,
-            reason or "", time.perf_counter() - t0, reg_names,
+            reason, time.perf_counter() - t0, reg_names,
             obj.points_in_object if obj is not None else (-1 if self.object_box is None else 0),
-            obj.object_points if obj is not None else -1,
+            obj.object_points if obj is not None else -1, requested,
         )
+
+    def _break_reason(self, prior_err: float | None) -> str | None:
+        """Why the model counts as broken (:meth:`_broken`; no model after 12 images), or None."""
+        if self.rec is None:
+            return f"no model after {len(self.id_of)} images" if len(self.id_of) >= 12 else None
+        return self._broken(prior_err)
 
     def _object_cloud(self) -> tuple[ObjectCloud, tuple[np.ndarray, np.ndarray] | None]:
         """The object's points of the live model (:mod:`~n3dr.nearrt.objectcloud`) and the cloud to export."""
@@ -667,7 +492,8 @@ class LiveModel:
         return time.perf_counter() - t0
 
     def finalize(self, out_dir: str) -> MergeReport:
-        """End of capture: retry every unregistered image, global refinement, write ``out_dir``."""
+        """End of capture: retry every unregistered image, global refinement, a re-solve in the
+        owner if the model is still broken, write ``out_dir``."""
         for i in self.given_up:
             self.pending[i] = 0
         self.given_up.clear()
@@ -676,6 +502,11 @@ class LiveModel:
         self.refine_global(self.cfg.final_ba_max_time_s)
         if self.pending:
             self.register(math.inf)
+        reason = self._break_reason(self._align()[1])
+        if reason is not None and not self.resolve_running:  # no latency to keep now: re-solve here
+            self.resolve_inline(reason, str(self.work_dir / "resolve"))
+            if self.pending:
+                self.register(math.inf)
         rep = self.merge(-1, out_dir)
         self.checkpoint()
         return rep

@@ -25,10 +25,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
-import json
 import logging
 import math
-import statistics
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -37,7 +35,6 @@ from typing import Any
 import numpy as np
 
 from n3dr.errors import InputError, N3drError
-from n3dr.geometry import CameraIntrinsics
 from n3dr.nearrt.config import PRIOR_CHECK_SOURCES, SfmConfig
 from n3dr.nearrt.jobs import (
     CameraSpec,
@@ -52,8 +49,11 @@ from n3dr.nearrt.jobs import (
     RefineJob,
     RefineResult,
     RegisterReport,
+    ResolveJob,
+    ResolveResult,
 )
 from n3dr.nearrt.pool import ProcessPool, call_owner, call_sfm, owner_init, worker_init
+from n3dr.nearrt.records import Frame, MergeOutcome
 from n3dr.nearrt.roi import as_rigid_transform, project_box_roi
 from n3dr.nearrt.triggers import MergeTrigger, select_match_candidates
 from n3dr.session import atomic_write_json
@@ -63,65 +63,6 @@ log = logging.getLogger(__name__)
 
 class SfmError(N3drError):
     """The near-RT SfM pipeline cannot go on (a merge timed out, the owner keeps dying)."""
-
-
-@dataclass(frozen=True)
-class Frame:
-    """One captured image handed to the pipeline."""
-
-    key: str
-    """Unique image name, relative to the pipeline's ``image_root`` (POSIX)."""
-    path: str
-    uav: int = 0
-    section: int | None = None
-    camera: CameraIntrinsics | None = None
-    """Calibrated intrinsics; ``None`` = unknown (estimated by bundle adjustment)."""
-    prior_m: tuple[float, float, float] | None = None
-    """UAV position (world, metres) when captured; ``None`` or non-finite = no prior."""
-    prior_T_world_cam: Any = None
-    """(4, 4) camera pose prior (OpenCV camera → world) from the UAV pose and the camera mount
-    (:func:`~n3dr.nearrt.roi.pose_prior_T_world_cam`); with the pipeline's ``object_box_m`` it
-    gives the image's ROI. ``None`` or not a finite rigid 4x4 = no ROI."""
-    prior_source: str | None = None
-    """Where the prior came from (``optitrack``, ``loco``, …: the frame record's ``pose.source``);
-    sets the ROI's margin when ``sfm.roi_margin_m`` is auto."""
-
-
-@dataclass(frozen=True)
-class MergeOutcome:
-    """What one merge produced (also the ``sfm_update`` journal record)."""
-
-    iteration: int
-    out_dir: str
-    trigger: str
-    n_images: int
-    """Images received since the previous merge."""
-    num_images: int
-    """Images in the database so far."""
-    num_reg: int
-    num_points: int
-    mean_reproj_error_px: float
-    latency_s: float
-    """From the last image of the merge submitted to the cloud written."""
-    merge_s: float
-    """Time the owner spent on the merge itself (alignment, checks, writing)."""
-    aligned: str
-    prior_error_median_m: float | None
-    resolved_from_scratch: bool
-    reason: str
-    trigger_delay_s: float = 0.0
-    """Part of ``latency_s`` before the trigger fired: from the last image in to the frame
-    that showed its UAV had left the section (one capture interval), or ``idle_merge_s``."""
-    points_in_object: int = -1
-    """Points of the model inside the object's box (-1: the pipeline has no ``object_box_m``)."""
-    object_points: int = -1
-    """Points in the merge's ``points.ply``: the object's tracks when the images had ROIs."""
-    queue_s: float = 0.0
-    """Part of ``latency_s`` from the trigger until this merge started (an earlier merge still running)."""
-    images_s: float = 0.0
-    """Part of ``latency_s`` from this merge's start until its images were extracted, matched and registered."""
-    refining: bool = False
-    """A global BA of a snapshot (refiner process) was running when the merge started."""
 
 
 @dataclass
@@ -217,6 +158,9 @@ class SfmPipeline:
         self._merges_in_flight = 0
         """Merges scheduled and not finished (queued or running)."""
         self._refine_task: asyncio.Task[Any] | None = None
+        self._resolve_task: asyncio.Task[Any] | None = None
+        self.resolves = 0
+        """Re-solves from scratch that ran (adopted or not)."""
         self._refined_at = 0
         self.refinements = 0
         self._closed = False
@@ -224,7 +168,8 @@ class SfmPipeline:
         self.owner_max_s: dict[str, float] = {}
         self.frame_s: list[float] = []
         """Per frame: submit → registration attempted (the pipeline's per-image latency)."""
-        self.timings: dict[str, float] = {"extract_s": 0.0, "match_s": 0.0, "register_s": 0.0, "global_s": 0.0}
+        self.timings: dict[str, float] = {"extract_s": 0.0, "match_s": 0.0, "register_s": 0.0, "global_s": 0.0,
+                                         "resolve_s": 0.0}
 
     # -- lifecycle
     async def start(self) -> SfmPipeline:
@@ -334,9 +279,10 @@ class SfmPipeline:
         """End of capture: merge the rest, then the final model (global refinement) to ``out_dir``."""
         await self.merge_now("final")
         await self._merges_idle()
-        if self._refine_task is not None:
-            with contextlib.suppress(Exception):
-                await self._refine_task
+        for task in (self._resolve_task, self._refine_task):  # the final model starts from their results
+            if task is not None:
+                with contextlib.suppress(Exception):
+                    await task
         rep: MergeReport = await self._owner("finalize", str(out_dir))
         for name in await self._owner("unregistered"):
             if not any(s["file"] == name for s in self.skipped):
@@ -563,6 +509,33 @@ class SfmPipeline:
         finally:
             self._refine_task = None
 
+    async def _resolve_from_scratch(self) -> None:
+        """The re-solve a merge asked for (:mod:`~n3dr.nearrt.resolve`): the owner copies the
+        database, the refiner process solves the copy from scratch, the owner adopts the result
+        if it fits; merges and registrations go on meanwhile."""
+        try:
+            model_dir, failure = None, ""
+            try:
+                job: ResolveJob = await self._owner("resolve_snapshot", str(self.work_dir / "resolve"))
+                res: ResolveResult = await self.refiner.run(call_sfm, "resolve_database", job)
+                self.timings["resolve_s"] += res.elapsed_s
+                model_dir = res.model_dir
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:  # the live model stays; the next merge's reason says why
+                log.exception("sfm: re-solve failed")
+                failure = f"re-solve failed: {type(e).__name__}: {e}"
+            names: tuple[str, ...] = await self._owner("resolve_done", model_dir, failure)
+            self.resolves += 1
+            self.registered.update(names)
+            for k in names:  # registered by the re-solve: the owner will not try them again
+                fut = self._reg_waiters.get(k)
+                if fut is not None and not fut.done():
+                    fut.set_result(True)
+            self._register_wake.set()  # images registered after the copy go back into the model
+        finally:
+            self._resolve_task = None
+
     def _take_batch(self) -> list[_Pending]:
         batch, self._since_merge = self._since_merge, []
         self.trigger.merged()
@@ -582,21 +555,16 @@ class SfmPipeline:
             out = self.merges_dir / f"{it:04d}"
             rep: MergeReport = await self._owner("merge", it, str(out))
             latency = time.monotonic() - t_last_in
+            if rep.resolve_requested and self._resolve_task is None:
+                self._resolve_task = self._spawn(self._resolve_from_scratch())
             m = MergeOutcome(
                 it, str(out), trigger, len(batch), rep.num_images, rep.num_reg, rep.num_points,
                 rep.mean_reproj_error_px, latency, rep.elapsed_s, rep.aligned, rep.prior_error_median_m,
                 rep.resolved_from_scratch, rep.reason, max(0.0, t_trigger - t_last_in),
                 rep.points_in_object, rep.object_points, max(0.0, t_start - max(t_trigger, t_last_in)),
-                t_images - t_start, refining,
+                t_images - t_start, refining, self._resolve_task is not None,
             )
             self.registered = set(rep.registered)
-            if rep.resolved_from_scratch:
-                # a re-solve registered images the owner will not try again: their frames are done
-                # (else a later merge would wait for them until merge_timeout_s)
-                for k in rep.registered:
-                    fut = self._reg_waiters.get(k)
-                    if fut is not None and not fut.done():
-                        fut.set_result(True)
             self.merges.append(m)
             rec = asdict(m)
             if self.rel_root is not None and out.resolve().is_relative_to(self.rel_root):
@@ -641,50 +609,3 @@ def _as_box(box: Any) -> tuple[np.ndarray, np.ndarray] | None:
 def _finite(d: dict[str, Any]) -> dict[str, Any]:
     """JSON-safe copy: NaN/inf become None."""
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
-
-
-def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: float) -> dict[str, Any]:
-    """The ``stats.json`` document of a replay."""
-    lat = [m.latency_s for m in pipeline.merges]
-    return _finite_deep(
-        {
-            "registered": final.num_reg,
-            "total": total,
-            "registered_ratio": final.num_reg / total if total else 0.0,
-            "num_points": final.num_points,
-            "points_in_object": final.points_in_object,
-            "object_points": final.object_points,
-            "roi_frames": pipeline.roi_frames,
-            "pairs_prior_rejected": pipeline.pairs_prior_rejected,
-            "mean_reproj_error_px": final.mean_reproj_error_px,
-            "aligned": final.aligned,
-            "prior_error_median_m": final.prior_error_median_m,
-            "merge_latencies_s": lat,
-            "merges": [asdict(m) for m in pipeline.merges],
-            "skipped": pipeline.skipped,
-            "timings_s": {**pipeline.timings, "wall_s": wall_s},
-            "owner_calls_s": pipeline.owner_s,
-            "owner_calls_max_s": pipeline.owner_max_s,
-            "frame_latency_p50_s": statistics.median(pipeline.frame_s) if pipeline.frame_s else None,
-            "frame_latency_max_s": max(pipeline.frame_s) if pipeline.frame_s else None,
-            "errors": pipeline.errors,
-            "global_refinements": pipeline.refinements,
-            "worker_restarts": pipeline.workers.restarts,
-            "owner_restarts": pipeline.owner.restarts,
-        }
-    )
-
-
-def _finite_deep(o: Any) -> Any:
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _finite_deep(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite_deep(v) for v in o]
-    return o
-
-
-def write_stats(path: Path, stats: dict[str, Any]) -> None:
-    atomic_write_json(path, stats)
-    json.loads(Path(path).read_text())  # fail loudly here rather than in a reader

@@ -91,6 +91,7 @@ JOBS = {
     "extract_features": "n3dr.nearrt.features",
     "match_image": "n3dr.nearrt.features",
     "refine_snapshot": "n3dr.nearrt.refine",
+    "resolve_database": "n3dr.nearrt.resolve",
 }
 """Worker job name → the module that defines it (imported in the worker, not here)."""
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import asyncio
 import csv
+import json
 import math
+import statistics
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -15,8 +17,9 @@ import numpy as np
 from n3dr.errors import InputError
 from n3dr.geometry import CameraIntrinsics
 from n3dr.nearrt.config import SfmConfig
-from n3dr.nearrt.pipeline import Frame, SfmPipeline, stats_json, write_stats
-from n3dr.session import JsonlWriter, Session
+from n3dr.nearrt.jobs import MergeReport
+from n3dr.nearrt.pipeline import Frame, SfmPipeline
+from n3dr.session import JsonlWriter, Session, atomic_write_json
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 
@@ -244,3 +247,51 @@ async def replay(
     finally:
         await pipe.close()
         journal.close()
+
+
+def stats_json(pipeline: SfmPipeline, final: MergeReport, total: int, wall_s: float) -> dict[str, Any]:
+    """The ``stats.json`` document of a replay."""
+    lat = [m.latency_s for m in pipeline.merges]
+    return _finite_deep(
+        {
+            "registered": final.num_reg,
+            "total": total,
+            "registered_ratio": final.num_reg / total if total else 0.0,
+            "num_points": final.num_points,
+            "points_in_object": final.points_in_object,
+            "object_points": final.object_points,
+            "roi_frames": pipeline.roi_frames,
+            "pairs_prior_rejected": pipeline.pairs_prior_rejected,
+            "mean_reproj_error_px": final.mean_reproj_error_px,
+            "aligned": final.aligned,
+            "prior_error_median_m": final.prior_error_median_m,
+            "merge_latencies_s": lat,
+            "merges": [asdict(m) for m in pipeline.merges],
+            "skipped": pipeline.skipped,
+            "timings_s": {**pipeline.timings, "wall_s": wall_s},
+            "owner_calls_s": pipeline.owner_s,
+            "owner_calls_max_s": pipeline.owner_max_s,
+            "frame_latency_p50_s": statistics.median(pipeline.frame_s) if pipeline.frame_s else None,
+            "frame_latency_max_s": max(pipeline.frame_s) if pipeline.frame_s else None,
+            "errors": pipeline.errors,
+            "global_refinements": pipeline.refinements,
+            "resolves": pipeline.resolves,
+            "worker_restarts": pipeline.workers.restarts,
+            "owner_restarts": pipeline.owner.restarts,
+        }
+    )
+
+
+def _finite_deep(o: Any) -> Any:
+    if isinstance(o, float):
+        return o if math.isfinite(o) else None
+    if isinstance(o, dict):
+        return {k: _finite_deep(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite_deep(v) for v in o]
+    return o
+
+
+def write_stats(path: Path, stats: dict[str, Any]) -> None:
+    atomic_write_json(path, stats)
+    json.loads(Path(path).read_text())  # fail loudly here rather than in a reader

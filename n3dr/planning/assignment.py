@@ -95,10 +95,15 @@ def _separation_ok(d: np.ndarray, sep: float) -> bool:
     return bool((d >= floor).all() and d[-1] >= sep - 1e-9)
 
 
-def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits) -> SafePlan | None:
-    """The shortest safe plan that sends UAV ``states[i]`` to region ``regions[i]``, or None."""
+def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits,
+               holds: np.ndarray | None = None) -> SafePlan | None:
+    """The shortest safe plan that sends UAV ``states[i]`` to region ``regions[i]``, or None.
+
+    Each UAV holds (and slow-orbits) at its region's centre, or at ``holds[k]`` (R,) azimuth,
+    rad, where that is finite (the middle of the region's largest hole between captures)."""
     u = len(states)
-    hold = [float(geom.region_center_azimuth(k)) for k in regions]
+    hold = [float(holds[k]) if holds is not None and np.isfinite(holds[k]) else float(geom.region_center_azimuth(k))
+            for k in regions]
     zs = [geom.uav_altitude_m(s.uav) for s in states]
     amps = slow_orbit_amplitude(geom, hold, zs, limits)
     timings: list[tuple[int, ...] | None] = [None] + list(itertools.permutations(range(u))) if u > 1 else [None]
@@ -144,8 +149,9 @@ def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeom
     return best[1] if best else None
 
 
-def assign(states: list[UavState], candidates: Iterable[tuple[int, ...]], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits, max_candidates: int = 400) -> SafePlan:
-    """The first candidate assignment (in the given order) that has a safe plan.
+def assign(states: list[UavState], candidates: Iterable[tuple[int, ...]], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits,
+           max_candidates: int = 400, holds: np.ndarray | None = None) -> SafePlan:
+    """The first candidate assignment (in the given order) that has a safe plan (``holds``: :func:`plan_paths`).
 
     Raises :class:`PlanningError` when none of the first ``max_candidates`` has one (e.g. the
     orbit is outside the geofence, or too small for the separation).
@@ -155,7 +161,7 @@ def assign(states: list[UavState], candidates: Iterable[tuple[int, ...]], geom: 
             break
         if len(set(cand)) != len(cand):
             continue
-        plan = plan_paths(states, tuple(int(c) for c in cand), geom, centroid_m, limits)
+        plan = plan_paths(states, tuple(int(c) for c in cand), geom, centroid_m, limits, holds)
         if plan is not None:
             return plan
     fence_ok = all(

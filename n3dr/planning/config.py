@@ -51,6 +51,10 @@ class PlanningConfig(Section):
     view_min_cameras: int = Field(5, ge=2, description="View rule: cameras that must face a hull sample within view_max_incidence_deg for it to count as seen.")
     view_own_cameras: int = Field(3, ge=0, description="View rule: how many of them must lie in the sample's own region (its azimuth sector), so oblique views from neighbouring regions alone do not cover it.")
     view_max_incidence_deg: float = Field(55.0, gt=0.0, le=90.0, description="View rule: largest angle between a hull sample's normal and the ray to a camera that counts as having seen it (also: which hull samples a region's arc can see at all).")
+    view_max_gap_deg: float = Field(
+        14.0, ge=0.0, le=90.0,
+        description="View rule: a region is photographed only when no gap between neighbouring capture azimuths (about C_obj) on its arc exceeds this, degrees (even arc sampling, planning/view_coverage.py); the UAV is sent to the largest hole; 0 turns it off.",
+    )
     view_min_spread_deg: float = Field(10.0, ge=0.0, le=90.0, description="View rule: smallest spread of a seen sample's viewing rays (a well-conditioned triangulation; the evaluation's geometric coverage asks 5).")
     min_separation_m: float = Field(0.5, gt=0.0, description="Minimum 3D distance between two UAVs, checked along their sampled paths.")
     max_speed_mps: float = Field(0.3, gt=0.0, le=2.0, description="Speed limit used to time waypoints.")

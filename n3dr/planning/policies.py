@@ -16,7 +16,7 @@ to a distinct region through :mod:`n3dr.planning.assignment` (safe, feasible pat
   min(S_k / τ_k, f_k / f_min) (ties: the shorter flight), waypoint at the region's centre on the
   orbit at the UAV's altitude, yaw ψ = atan2(y_obj − y_uav, x_obj − x_uav).
 * ``gain`` — coverage is the fraction of each region's surface-direction bins with enough
-  well-triangulated points (:func:`n3dr.planning.coverage.direction_coverage`); terminate when
+  well-triangulated points (:func:`n3dr.planning.direction_coverage.direction_coverage`); terminate when
   every region reaches ``gain_terminate_fraction``; otherwise pick the assignment with the
   largest expected gain (the unmet need of the bins a region observes, bins shared between two
   UAVs' regions counted once) per metre flown.
@@ -44,15 +44,19 @@ from n3dr.planning.coverage import (
     OrbitGeometry,
     PreparedCloud,
     auto_tau,
-    direction_coverage,
     prepare_cloud,
     visibility,
     visible_area_m2,
     voxel_downsample,
-    well_triangulated,
 )
+from n3dr.planning.direction_coverage import direction_coverage, well_triangulated
 from n3dr.planning.errors import PlanningError
-from n3dr.planning.view_coverage import ViewCoverage, hull_view_coverage
+from n3dr.planning.view_coverage import (
+    ViewCoverage,
+    arc_coverage,
+    arc_hold_azimuths,
+    hull_view_coverage,
+)
 from n3dr.planning.waypoints import Limits, Waypoint
 
 POLICIES = ("static", "algorithm1", "gain")
@@ -97,6 +101,9 @@ class PlannerSettings:
     view_own_cameras: int = 3
     view_max_incidence_deg: float = 55.0
     view_min_spread_deg: float = 10.0
+    view_max_gap_deg: float = 0.0
+    """algorithm1 with the view rule: largest gap between capture azimuths on a photographed
+    region's arc, degrees (0: no arc rule; :func:`~n3dr.planning.view_coverage.arc_coverage`)."""
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
@@ -167,6 +174,7 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         view_own_cameras=p.view_own_cameras,
         view_max_incidence_deg=p.view_max_incidence_deg,
         view_min_spread_deg=p.view_min_spread_deg,
+        view_max_gap_deg=p.view_max_gap_deg,
     )
 
 
@@ -185,7 +193,11 @@ class RegionScore:
     covered: bool = False
     """The policy's verdict for this region (algorithm1: S_k ≥ τ_k and f_k ≥ f_min)."""
     photographed: bool = False
-    """f_k ≥ f_min: the region's hull has been photographed (it may still wait for the SfM's points)."""
+    """f_k ≥ f_min and a_k = 1: the region's hull has been photographed, its arc without holes
+    (it may still wait for the SfM's points)."""
+    arc: float | None = None
+    """a_k, the fraction of the region's arc within half ``view_max_gap_deg`` of a capture azimuth
+    (None: the view rule or the arc rule off)."""
 
 
 @dataclass(frozen=True)
@@ -243,6 +255,7 @@ class CoverageDecision:
             seen=None if all(r.seen is None for r in self.regions) else [None if r.seen is None else round(r.seen, 4) for r in self.regions],
             covered=[bool(r.covered) for r in self.regions],
             photographed=[bool(r.photographed) for r in self.regions],
+            arc=None if all(r.arc is None for r in self.regions) else [None if r.arc is None else round(r.arc, 4) for r in self.regions],
             counts=dict(self.counts),
             min_separation_m=None if self.min_separation_m is None or not np.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
         )
@@ -302,8 +315,7 @@ def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInp
     box about C_obj (the orbit plan's size, else the cluster's extent, as for the automatic τ), from
     the capture positions of ``inp`` when given, else its registered cameras; None without either
     or with ``view_min_fraction`` = 0."""
-    src = inp.capture_centers_m if inp.capture_centers_m is not None else inp.camera_centers_m
-    cams = None if src is None else np.asarray(src, dtype=float).reshape(-1, 3)
+    cams = _view_cameras(inp)
     if settings.view_min_fraction <= 0 or cams is None or not len(cams):
         return None
     c = prep.centroid_m
@@ -311,6 +323,12 @@ def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInp
                               max_incidence_deg=settings.view_max_incidence_deg,
                               min_cameras=settings.view_min_cameras, own_cameras=settings.view_own_cameras,
                               min_spread_deg=settings.view_min_spread_deg)
+
+
+def _view_cameras(inp: CoverageInput) -> np.ndarray | None:
+    """(C, 3) where the images were taken (capture positions, else the registered cameras), or None."""
+    src = inp.capture_centers_m if inp.capture_centers_m is not None else inp.camera_centers_m
+    return None if src is None else np.asarray(src, dtype=float).reshape(-1, 3)
 
 
 def _box_half(prep: PreparedCloud, settings: PlannerSettings) -> np.ndarray:
@@ -381,20 +399,28 @@ def decide(
         scores = cov.fraction
         terminate = bool(scores.min() >= settings.gain_terminate_fraction)
         covered = scores >= settings.gain_terminate_fraction
-        seen, photographed = None, np.zeros(g.regions, bool)
+        seen, photographed, arc = None, np.zeros(g.regions, bool), None
     else:
         scores = points.astype(float)
         view = view_scores(prep, settings, inp)
         seen = None if view is None else view.fraction
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)  # 1 = just covered
         ratio = ratio_s if seen is None else np.minimum(ratio_s, seen / settings.view_min_fraction)
+        arc = None
+        if seen is not None and settings.view_max_gap_deg > 0:  # even arc sampling, no holes
+            arc = arc_coverage(_view_cameras(inp), c, g, settings.view_max_gap_deg)
+            ratio = np.minimum(ratio, np.where(arc >= 1.0 - 1e-9, 1.0, arc))
+            holds = arc_hold_azimuths(_view_cameras(inp), c, g)
         covered = ratio >= 1.0
         photographed = np.zeros(g.regions, bool) if seen is None else seen >= settings.view_min_fraction
+        if arc is not None:
+            photographed &= arc >= 1.0 - 1e-9
         terminate = bool(covered.all())
         # worst first: regions still to photograph (by ratio), then those photographed and waiting
         # for the SfM's points (flying there adds no image), then the covered ones
         need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s, ratio))
 
+    holds = None if policy != "algorithm1" or arc is None else np.where(arc >= 1.0 - 1e-9, np.nan, holds)
     safe: SafePlan | None = None
     if policy == "static":
         terminate = static_steps_done >= int(np.ceil(settings.static_laps * g.regions / len(states)))
@@ -408,11 +434,12 @@ def decide(
             candidates = ranked_tuples(np.round(need, 9), states, g)
         else:
             candidates = _gain_candidates(cov.observable, cov.deficit, states, g, settings.gain_travel_offset_m)
-        safe = assign(states, candidates, g, c, settings.limits)
+        safe = assign(states, candidates, g, c, settings.limits, holds=holds)
 
     is_gain = policy == "gain"
     regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k], None if is_gain else float(taus[k]),
-                                None if seen is None else float(seen[k]), bool(covered[k]), bool(photographed[k]))
+                                None if seen is None else float(seen[k]), bool(covered[k]), bool(photographed[k]),
+                                None if arc is None else float(arc[k]))
                     for k in range(g.regions))
     return CoverageDecision(
         policy=policy,

@@ -24,8 +24,18 @@ normals — independent of how many points the live SfM has triangulated so far:
   arc was never flown is not seen, however much of it the neighbours saw at grazing angles;
 * f_k = seen samples / samples of region k (1 where the region has no samples).
 
-Algorithm 1 then terminates when every S_k ≥ τ_k *and* every f_k ≥ ``planning.view_min_fraction``;
-the worst region (smallest min(S_k/τ_k, f_k/f_min)) is flown first.
+Even arc sampling (:func:`arc_coverage`, ``planning.view_max_gap_deg``): the hull is a box, so
+a region's f_k reaches 1 with views 10–20° apart, or with a dense cluster plus a 50° hole (measured:
+algorithm1 stopped at 54 images and 0.77 geometric coverage with a 51° gap between two capture
+azimuths, while the same planner reached 0.82 with 47 images and no gap above 14°). The real
+surface has relief that only even sampling images everywhere, so a region's arc also has to be
+sampled without holes: a_k is the fraction of region k's arc within half ``max_gap_deg`` of some
+capture azimuth about C_obj (captures just beyond the region's edge count for its edge); a_k = 1
+means no gap between neighbouring capture azimuths on the arc exceeds ``max_gap_deg``. The
+largest hole is also where the planner sends the UAV (:func:`arc_hold_azimuths`).
+
+Algorithm 1 then terminates when every S_k ≥ τ_k, every f_k ≥ ``planning.view_min_fraction`` and
+every a_k = 1; the worst region (smallest min(S_k/τ_k, f_k/f_min, a_k)) is flown first.
 """
 
 from __future__ import annotations
@@ -35,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from n3dr.planning.coverage import (
+    TWO_PI,
     OrbitGeometry,
     azimuths,
     box_surface_samples,
@@ -124,3 +135,56 @@ def hull_view_coverage(box_center_m: np.ndarray, half_m: np.ndarray, centroid_m:
     seen = np.bincount(region[ok], minlength=geom.regions)
     frac = np.where(samples > 0, seen / np.maximum(samples, 1), 1.0)
     return ViewCoverage(fraction=frac, samples=samples, seen=seen)
+
+
+def _arc_distance_deg(arc_az_rad: np.ndarray, capture_az_rad: np.ndarray) -> np.ndarray:
+    """(A,) circular distance from each arc azimuth to the nearest capture azimuth, degrees (inf: none)."""
+    if len(capture_az_rad) == 0:
+        return np.full(len(arc_az_rad), np.inf)
+    d = np.abs(np.mod(arc_az_rad[:, None] - capture_az_rad[None, :] + np.pi, TWO_PI) - np.pi)
+    return np.degrees(d.min(axis=1))
+
+
+def _region_arc(geom: OrbitGeometry, k: int, step_deg: float) -> np.ndarray:
+    """Azimuths (rad) sampling region ``k``'s sector every ``step_deg`` (both edges included)."""
+    n = max(2, int(np.ceil(np.degrees(geom.sector_rad) / step_deg)) + 1)
+    return geom.offset_rad + k * geom.sector_rad + np.linspace(0.0, geom.sector_rad, n)
+
+
+def arc_coverage(capture_centers_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry, max_gap_deg: float,
+                 step_deg: float = 0.25) -> np.ndarray:
+    """(R,) a_k: the fraction of region k's arc within ``max_gap_deg`` / 2 of a capture azimuth
+    about ``centroid_m`` (module docstring); every ring and UAV together. 1 everywhere when
+    ``max_gap_deg`` <= 0 (the rule off)."""
+    if max_gap_deg <= 0:
+        return np.ones(geom.regions)
+    cams = np.asarray(capture_centers_m, dtype=float).reshape(-1, 3)
+    cams = cams[np.isfinite(cams).all(axis=1)]
+    az = azimuths(cams, centroid_m) if len(cams) else np.zeros(0)
+    out = np.empty(geom.regions)
+    for k in range(geom.regions):
+        d = _arc_distance_deg(_region_arc(geom, k, step_deg), az)
+        out[k] = float(np.mean(d <= 0.5 * max_gap_deg + 1e-9))
+    return out
+
+
+def arc_hold_azimuths(capture_centers_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry,
+                      step_deg: float = 0.25) -> np.ndarray:
+    """(R,) azimuth (rad) of the point of each region's arc farthest from every capture azimuth
+    (the middle of its largest hole; the region's centre when it has no capture at all, or when
+    its arc is sampled evenly enough that the centre is as far): where a UAV sent to fill the
+    region holds and slow-orbits."""
+    cams = np.asarray(capture_centers_m, dtype=float).reshape(-1, 3)
+    cams = cams[np.isfinite(cams).all(axis=1)]
+    centres = np.asarray(geom.region_center_azimuth(np.arange(geom.regions)), dtype=float)
+    if not len(cams):
+        return centres
+    az = azimuths(cams, centroid_m)
+    out = centres.copy()
+    for k in range(geom.regions):
+        arc = _region_arc(geom, k, step_deg)
+        d = _arc_distance_deg(arc, az)
+        d_centre = _arc_distance_deg(centres[k : k + 1], az)[0]
+        if d.max() > d_centre + 1e-9:
+            out[k] = arc[int(np.argmax(d))]
+    return out

@@ -120,3 +120,51 @@ def test_session_frames_carry_camera_pose_priors_and_the_object_box(sim_capture:
         assert np.linalg.norm(T[:3, 3] - Tt[:3, 3]) < 0.2
         cos = (np.trace(T[:3, :3].T @ Tt[:3, :3]) - 1) / 2
         assert np.degrees(np.arccos(np.clip(cos, -1, 1))) < 5.0
+
+
+@pytest.mark.slow
+async def test_merges_go_on_while_a_resolve_runs_in_the_refiner(sim_capture: Path, tmp_path: Path) -> None:
+    """A broken model is re-solved in the refiner process, not on the merge path (#10: a
+    re-solve held merges 1.9–2.9 s, and the next one queued behind it up to 6.1 s).
+
+    ``break_min_registered_ratio = 1``: the first merge with an unregistered image asks for a
+    re-solve. The refiner is kept busy for ``busy_s`` first, so the re-solve cannot end before
+    then; the merges meanwhile are out long before, serving the live model, and say a re-solve
+    is running. ``finish`` waits for it and reports its outcome."""
+    import asyncio
+    import time
+
+    from n3dr.nearrt.pipeline import SfmPipeline
+
+    source = frames_from_session(Session.open(sim_capture))
+    pipe = SfmPipeline(SfmConfig(workers=2, break_min_registered_ratio=1.0), work_dir=tmp_path / "work",
+                       image_root=source.image_root, merges_dir=tmp_path / "merges",
+                       expect_priors=source.expect_priors, object_box_m=source.object_box_m)
+    busy_s = 12.0
+    arrived: list[tuple[float, object]] = []
+
+    async def consume() -> None:
+        while True:
+            m = await pipe.next_merge()
+            arrived.append((time.monotonic(), m))
+
+    await pipe.start()
+    try:
+        t_busy = time.monotonic()
+        busy = asyncio.create_task(pipe.refiner.run(time.sleep, busy_s))
+        consumer = asyncio.create_task(consume())
+        for fr in source.frames:
+            await pipe.submit(fr)
+        final = await pipe.finish(tmp_path / "final")
+        await busy
+        consumer.cancel()
+    finally:
+        await pipe.close()
+    assert pipe.errors == [] and final.num_reg >= 54
+    started = [m for _, m in arrived if m.reason.endswith("re-solve started")]
+    assert len(started) == 1 and started[0].resolving and started[0].merge_s < 1.0
+    early = [(t, m) for t, m in arrived if t < t_busy + busy_s and m.iteration >= started[0].iteration]
+    assert len(early) >= 2, [(round(t - t_busy, 1), m.iteration) for t, m in arrived]  # merges went on
+    assert all(m.resolving and not m.resolved_from_scratch for _, m in early)
+    assert pipe.resolves == 1 and pipe.timings["resolve_s"] > 0
+    assert "re-solve adopted" in final.reason or "kept the live model" in final.reason, final.reason

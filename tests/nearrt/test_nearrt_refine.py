@@ -114,30 +114,3 @@ def test_a_model_off_its_optitrack_priors_is_resolved_again_once_it_has_grown(tm
     lm._resolved_reg = 6
     lm.source_of = {n: "loco" for n in lm.id_of}
     assert lm._broken(0.13) is None and lm._broken(0.6) == "median camera-to-prior distance 0.60 m > 0.50 m"
-
-
-def test_a_resolved_model_off_its_priors_is_not_adopted(tmp_path: Path, monkeypatch) -> None:
-    """A from-scratch re-solve replaces the live model only when it fits the position priors:
-    one whose cameras sit non-rigidly off mm-accurate priors (here ±0.3 units on alternate
-    cameras, a median ~0.3 after the best similarity) is rejected and the live model kept."""
-    truth = _synthetic()
-    names = [truth.image(i).name for i in sorted(truth.reg_image_ids())]
-    exact = dict(zip(names, _centres(truth), strict=True))
-    lm = live.LiveModel(tmp_path / "work", tmp_path, SfmConfig())
-    old = pycolmap.Reconstruction(truth)
-    lm.rec = old
-    lm.id_of = {n: i for i, n in enumerate(names)}
-    lm.source_of = dict.fromkeys(names, "optitrack")
-    resolved = pycolmap.Reconstruction(truth)
-    monkeypatch.setattr(live, "solve_from_scratch", lambda *a, **k: (resolved, 0.1))
-    lm.prior_of = dict(exact)
-    lm.resolve_from_scratch()
-    assert lm.rec is resolved and lm.resolve_rejected == ""  # fits its priors: adopted
-    lm.rec = old
-    up = np.array([0.0, 0.0, 0.3])
-    lm.prior_of = {n: c + (up if k % 2 else -up) for k, (n, c) in enumerate(exact.items())}
-    resolved = pycolmap.Reconstruction(truth)
-    lm.resolve_from_scratch()
-    assert lm.rec is old, "a model off its priors replaced the live one"
-    assert lm.resolve_rejected.startswith("re-solved model 0.") and "> 0.05 m: kept the live model" in lm.resolve_rejected
-    lm.close()

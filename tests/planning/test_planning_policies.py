@@ -7,7 +7,8 @@ import pytest
 
 from n3dr.planning import synthetic as syn
 from n3dr.planning.assignment import UavState
-from n3dr.planning.coverage import CoverageInput, well_triangulated
+from n3dr.planning.coverage import CoverageInput
+from n3dr.planning.direction_coverage import well_triangulated
 from n3dr.planning.errors import PlanningError
 from n3dr.planning.policies import decide, opposing_starts
 

@@ -10,7 +10,13 @@ import pytest
 from n3dr.planning import synthetic as syn
 from n3dr.planning.coverage import CoverageInput, OrbitGeometry
 from n3dr.planning.policies import decide, opposing_starts
-from n3dr.planning.view_coverage import hull_view_coverage, ray_spread_deg, seen_mask
+from n3dr.planning.view_coverage import (
+    arc_coverage,
+    arc_hold_azimuths,
+    hull_view_coverage,
+    ray_spread_deg,
+    seen_mask,
+)
 
 GEOM = {"mission__regions": 4, "mission__orbit_radius_m": 1.0, "mission__altitude_m": 0.3,
         "mission__object_centroid_m": [0.0, 0.0, 0.2]}
@@ -120,3 +126,53 @@ def test_capture_positions_say_what_was_photographed_before_the_sfm_registers_it
     assert d.regions[3].points < d.regions[3].tau
     assert not d.terminate and d.plans[0].region == 2
     assert d.to_record()["photographed"] == [True, True, False, True]
+
+
+def test_arc_coverage_is_the_arc_within_half_the_largest_gap_of_a_capture() -> None:
+    g = OrbitGeometry(center_m=(0.0, 0.0, 0.2), radius_m=1.0, altitude_m=0.3, delta_z_m=0.1, regions=4, slices=24)
+    c = np.array([0.0, 0.0, 0.2])
+
+    def at(deg) -> np.ndarray:
+        return np.stack([np.cos(np.deg2rad(deg)), np.sin(np.deg2rad(deg)), np.full(len(deg), 0.3)], axis=1)
+
+    even = at(np.arange(0.0, 360.0, 10.0))  # 10-degree steps everywhere
+    np.testing.assert_allclose(arc_coverage(even, c, g, 12.0), 1.0)
+    assert arc_coverage(even, c, g, 8.0).max() < 0.85  # 10 > 8: holes of 2 degrees in every step
+    # region 0 (0-90 deg) with a 40-degree hole from 30 to 70: 40 - 12 = 28 of its 90 degrees are uncovered
+    holed = at(np.array([0.0, 10.0, 20.0, 30.0, 70.0, 80.0, 90.0]))
+    a = arc_coverage(holed, c, g, 12.0)
+    assert a[0] == pytest.approx(1 - 28 / 90, abs=0.01) and a[2] == 0.0
+    hold = np.degrees(arc_hold_azimuths(holed, c, g))
+    assert hold[0] == pytest.approx(50.0, abs=0.3)  # the middle of the hole
+    assert hold[2] == pytest.approx(225.0, abs=0.3)  # no capture near: the centre (equally far everywhere)
+    # a capture just beyond the region's edge covers that edge; none at all: 0; the rule off: 1
+    edge = at(np.array([-5.0, 5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0, 85.0, 95.0]))
+    assert arc_coverage(edge, c, g, 12.0)[0] == 1.0
+    assert arc_coverage(np.zeros((0, 3)), c, g, 12.0).max() == 0.0
+    np.testing.assert_allclose(arc_coverage(holed, c, g, 0.0), 1.0)
+
+
+def test_a_region_with_a_hole_in_its_arc_is_not_photographed_and_the_uav_is_sent_to_the_hole(make_settings, surface) -> None:
+    """Region 0 photographed from 0-25 and 65-90 degrees (both UAV heights): its box hull is seen
+    (f_0 ≥ 0.95, the hull has no relief), but 40 degrees of its arc were never flown. With the arc
+    rule it is not photographed, the planner flies it first and holds in the middle of the hole."""
+    arcs = [(0.0, 25.0), (65.0, 360.0)]
+    cams = np.concatenate([_cams(np.deg2rad(a), np.deg2rad(b), int((b - a) / 4) + 1, z) for a, b in arcs for z in (0.3, 0.4)])
+    inp = CoverageInput(_sfm(surface, cams, 31), camera_centers_m=cams)
+    states = opposing_starts(make_settings(**GEOM).geom, 1)
+    no_arc = decide(inp, states, make_settings(**GEOM, planning__view_max_gap_deg=0.0))
+    assert no_arc.regions[0].seen >= 0.95 and no_arc.regions[0].arc is None
+    s = make_settings(**GEOM)
+    gap = s.view_max_gap_deg  # the default, 14 degrees
+    d = decide(inp, states, s)
+    arc = [r.arc for r in d.regions]
+    assert arc[0] == pytest.approx(1 - (40 - gap) / 90, abs=0.02) and min(arc[1:]) == 1.0, arc
+    assert [r.photographed for r in d.regions] == [False, True, True, True]
+    assert not d.regions[0].covered and not d.terminate and d.plans[0].region == 0
+    hold = np.degrees(np.arctan2(d.plans[0].position_m[1], d.plans[0].position_m[0]))
+    assert hold == pytest.approx(45.0, abs=1.0), hold
+    assert d.to_record()["arc"][1:] == [1.0, 1.0, 1.0]
+    # photographing the hole (one more image every 6 degrees) closes it
+    filled = np.concatenate([cams, _cams(np.deg2rad(28.0), np.deg2rad(62.0), 7, 0.35)])
+    done = decide(CoverageInput(_sfm(surface, filled, 31), camera_centers_m=filled), states, make_settings(**GEOM))
+    assert done.regions[0].arc == 1.0 and done.regions[0].photographed
