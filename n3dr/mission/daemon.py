@@ -26,17 +26,18 @@ import math
 import sys
 import time
 from collections import deque
-from dataclasses import dataclass, field, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from n3dr.config import N3drConfig
 from n3dr.link.aideck import ImageStream
-from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_TUMBLED, Telemetry, UavLink
+from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_TUMBLED, UavLink
 from n3dr.link.hub import PoseHistory
 from n3dr.mission.geometry import section_of, start_azimuth, static_spacing_rad
 from n3dr.mission.pilot import CAPTURING, Pilot, PilotSettings, PilotState
 from n3dr.mission.recorder import FrameRecorder, StoredFrame, cancel_requested
+from n3dr.mission.results import COMPLETED, MissionResult, UavView
 from n3dr.mission.strategies import DynamicScan, StaticOrbit
 from n3dr.session import JsonlWriter, Session
 
@@ -44,32 +45,6 @@ if sys.version_info >= (3, 11):
     from asyncio import TaskGroup
 else:  # pragma: no cover
     from taskgroup import TaskGroup
-
-COMPLETED = ("covered", "budget", "orbit_flown")
-
-
-@dataclass
-class MissionResult:
-    outcome: str
-    """covered | budget | orbit_flown | time_limit | no_uav_left | interrupted | error."""
-    reason: str
-    exit_code: int
-    summary: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass
-class UavView:
-    """What the dashboard shows of one UAV (refreshed by the daemon, read by the status task)."""
-
-    name: str
-    state: str = "connect"
-    reason: str = ""
-    telemetry: Telemetry | None = None
-    region: int | None = None
-    target: tuple[float, float, float, float] | None = None
-    tel_rate_hz: float = 0.0
-    """State-estimate samples received over the last second (the radio link's health)."""
-
 
 class MissionDaemon:
     """Compose links, streams, SfM and the coverage manager; see the module docstring."""
