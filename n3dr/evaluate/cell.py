@@ -6,7 +6,7 @@ source) it was asked for:
 
 1. **Viewpoints** — ``static``: the first ``uavs`` UAVs' pool images evenly spaced along their
    orbit, ``budget`` in all. ``algorithm1`` / ``gain`` (dynamic): a static seed of
-   ``seed_fraction × budget`` images, then the real planner in a loop
+   ``seed_images`` images (or ``seed_fraction × budget``), then the real planner in a loop
    (:func:`n3dr.planning.policies.decide` on the cloud seen so far, with R regions): each UAV
    gets the unused pool images of the region it is sent to, nearest the chosen waypoint first,
    ``step_images`` per decision, until the budget is spent or the planner says "covered". The
@@ -42,10 +42,11 @@ __all__ = ["CellResult", "CellSettings", "CellSpec", "run_cell", "select_viewpoi
 STRATEGIES = ("static", "algorithm1", "gain")
 PHASES = ("near-rt", "non-rt")
 POSE_SOURCES = ("sfm", "fused")
-PROTOCOL = 3
+PROTOCOL = 4
 """Version of what a cell measures, part of the experiment's settings hash (a finished cell of an
 older protocol is redone, not resumed). 2: poses from :func:`n3dr.fusion.fuse.fuse_frames`, the
-tight crop after the alignment; 3: a rigid pre-alignment of the coarse crop (a scaled one shrank it)."""
+tight crop after the alignment; 3: a rigid pre-alignment of the coarse crop (a scaled one shrank it);
+4: the dynamic strategies' static seed can be a fixed number of images (``seed_images``)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +68,8 @@ class CellSettings:
 
     combos: tuple[tuple[str, str], ...] = (("near-rt", "sfm"), ("non-rt", "sfm"), ("non-rt", "fused"))
     seed_fraction: float = 0.4
+    seed_images: int | None = None
+    """Dynamic strategies' static seed: this many images whatever the budget (None: seed_fraction × budget)."""
     step_images: int = 4
     crop_margin_m: float = 0.03
     coarse_margin_m: float = 0.15
@@ -158,6 +161,13 @@ def triangulate_pairs(images: list[PoolImage], poses: dict[str, np.ndarray], poo
     return np.concatenate(out) if out else np.zeros((0, 3))
 
 
+def seed_size(spec: CellSpec, settings: CellSettings) -> int:
+    """Images of a dynamic cell's static seed: ``seed_images`` (or ``seed_fraction`` of the
+    budget), at least two per UAV (the paper's bootstrap), at most the budget."""
+    want = settings.seed_images if settings.seed_images is not None else int(round(settings.seed_fraction * spec.budget))
+    return max(2 * spec.uavs, min(spec.budget, want))
+
+
 def _planner_settings(pool: Pool, spec: CellSpec, policy: str):
     from n3dr.config import load_config
     from n3dr.planning.policies import settings_from_config
@@ -180,7 +190,7 @@ def select_viewpoints(pool: Pool, spec: CellSpec, settings: CellSettings,
 
     if spec.strategy == "static":
         return select_static(pool, spec.uavs, spec.budget), []
-    n_seed = max(2 * spec.uavs, min(spec.budget, int(round(settings.seed_fraction * spec.budget))))
+    n_seed = seed_size(spec, settings)
     chosen = select_static(pool, spec.uavs, n_seed)
     used = {im.key for im in chosen}
     ps = _planner_settings(pool, spec, spec.strategy)

@@ -65,7 +65,8 @@ class TableSpec(_M):
 
 
 class FigureSpec(TableSpec):
-    x: Literal["budget", "regions", "uavs"] = Field("budget", description="Horizontal axis.")
+    x: Literal["budget", "regions", "uavs", "images"] = Field(
+        "budget", description="Horizontal axis; images: the images a cell used (a dynamic strategy can stop before its budget), its series varying over the budget.")
     metrics: list[str] = Field(default_factory=lambda: ["psnr", "chamfer_m", "fscore_0.01"], description="One panel per metric.")
 
 
@@ -86,7 +87,9 @@ class CellSection(_M):
     combos: list[tuple[Literal["near-rt", "non-rt"], Literal["sfm", "fused"]]] = Field(
         default_factory=lambda: [("near-rt", "sfm"), ("non-rt", "sfm"), ("non-rt", "fused")],
         description="(phase, pose source) rows every cell produces.")
-    seed_fraction: float = Field(0.4, gt=0.0, le=1.0, description="Dynamic strategies: share of the budget flown as a static seed.")
+    seed_fraction: float = Field(0.4, gt=0.0, le=1.0, description="Dynamic strategies: share of the budget flown as a static seed (when seed_images is not set).")
+    seed_images: int | None = Field(
+        None, ge=2, description="Dynamic strategies: a static seed of this many images (all UAVs) whatever the budget; unset: seed_fraction x budget.")
     step_images: int = Field(4, ge=1, description="Dynamic strategies: images per UAV per planner decision.")
     crop_margin_m: float = Field(0.03, ge=0.0, description="Aligned clouds are cropped to the object box plus this margin before scoring.")
     coarse_margin_m: float = Field(
@@ -180,7 +183,8 @@ def _cell_settings(spec: ExperimentSpec):
     from n3dr.evaluate.cell import CellSettings
 
     c = spec.cells
-    return CellSettings(combos=tuple(tuple(x) for x in c.combos), seed_fraction=c.seed_fraction, step_images=c.step_images,
+    return CellSettings(combos=tuple(tuple(x) for x in c.combos), seed_fraction=c.seed_fraction, seed_images=c.seed_images,
+                        step_images=c.step_images,
                         crop_margin_m=c.crop_margin_m, coarse_margin_m=c.coarse_margin_m, reference_points=c.reference_points, evaluation=dict(spec.evaluation))
 
 

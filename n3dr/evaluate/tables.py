@@ -124,13 +124,17 @@ def figure_png(f, base, rows: list[dict], path: Path) -> None:
     idx = _index(rows)
     trs = _table_rows(f, base, idx)
     series: dict[str, list[tuple[float, dict]]] = {}
-    others = [k for k in ("object", "strategy", "uavs", "regions", "budget") if getattr(f.vary, k) and k != f.x]
+    others = [k for k in ("object", "strategy", "uavs", "regions", "budget")
+              if getattr(f.vary, k) and k != f.x and not (f.x == "images" and k == "budget")]
     for c, ph, ps, r in trs:
         if r is None:
             continue
         label = ", ".join([*(f"{getattr(c, k)}" if k != "uavs" else f"{c.uavs} UAV" for k in others),
                            *([ph] if len(f.phases) > 1 else []), *([ps] if len(f.poses) > 1 and ph == "non-rt" else [])]) or "base"
-        series.setdefault(label, []).append((float(getattr(c, f.x)), r))
+        x = r.get("images") if f.x == "images" else getattr(c, f.x)
+        if not isinstance(x, int | float):
+            continue
+        series.setdefault(label, []).append((float(x), r))
     n = len(f.metrics)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False)
     for ax, m in zip(axes[0], f.metrics, strict=True):
@@ -140,7 +144,7 @@ def figure_png(f, base, rows: list[dict], path: Path) -> None:
             ys = [p[1].get(m, float("nan")) for p in pts]
             ys = [y if isinstance(y, float) else float("nan") for y in ys]
             ax.plot(xs, ys, marker="o", label=label)
-        ax.set_xlabel({"budget": "image budget", "regions": "regions R", "uavs": "UAVs"}[f.x])
+        ax.set_xlabel({"budget": "image budget", "regions": "regions R", "uavs": "UAVs", "images": "images used"}[f.x])
         ax.set_ylabel(LABELS.get(m, m.replace("_", " ")))
         ax.grid(alpha=0.3)
     axes[0][0].legend(fontsize=7)
