@@ -115,12 +115,9 @@ def table_markdown(t, base, rows: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure_png(f, base, rows: list[dict], path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def figure_series(f, base, rows: list[dict]) -> dict[str, list[tuple[float, dict]]]:
+    """A figure's lines: label → [(x, row)] sorted by x. ``x`` is the cell's ``f.x`` setting, or
+    with ``x = "images"`` the images the cell used (its series then run over the budget)."""
     idx = _index(rows)
     trs = _table_rows(f, base, idx)
     series: dict[str, list[tuple[float, dict]]] = {}
@@ -132,14 +129,25 @@ def figure_png(f, base, rows: list[dict], path: Path) -> None:
         label = ", ".join([*(f"{getattr(c, k)}" if k != "uavs" else f"{c.uavs} UAV" for k in others),
                            *([ph] if len(f.phases) > 1 else []), *([ps] if len(f.poses) > 1 and ph == "non-rt" else [])]) or "base"
         x = r.get("images") if f.x == "images" else getattr(c, f.x)
-        if not isinstance(x, int | float):
+        try:
+            x = float(x)
+        except (TypeError, ValueError):
             continue
-        series.setdefault(label, []).append((float(x), r))
+        series.setdefault(label, []).append((x, r))
+    return {k: sorted(v, key=lambda p: p[0]) for k, v in series.items()}
+
+
+def figure_png(f, base, rows: list[dict], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    series = figure_series(f, base, rows)
     n = len(f.metrics)
     fig, axes = plt.subplots(1, n, figsize=(4.2 * n, 3.4), squeeze=False)
     for ax, m in zip(axes[0], f.metrics, strict=True):
         for label, pts in series.items():
-            pts = sorted(pts, key=lambda p: p[0])
             xs = [p[0] for p in pts]
             ys = [p[1].get(m, float("nan")) for p in pts]
             ys = [y if isinstance(y, float) else float("nan") for y in ys]

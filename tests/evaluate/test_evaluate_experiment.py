@@ -148,3 +148,37 @@ def test_paper_grid_covers_the_protocol() -> None:
     assert {c.budget for c in grid} == {50, 100, 150, 200, 250}
     assert {c.object for c in grid} == {"printed", "tall"}
     assert len({c.id for c in grid}) == len(grid)
+
+
+def test_dynamic_seed_is_fixed_or_a_share_of_the_budget() -> None:
+    """``seed_images`` gives every budget the same static seed (the planner chooses the rest);
+    without it the seed is ``seed_fraction`` of the budget; always >= 2 per UAV, <= the budget."""
+    from n3dr.evaluate.cell import CellSettings, CellSpec, seed_size
+
+    fixed, share = CellSettings(seed_images=24), CellSettings(seed_fraction=0.4)
+    for b in (50, 100, 250):
+        assert seed_size(CellSpec("printed", "algorithm1", 2, 4, b), fixed) == 24
+    assert [seed_size(CellSpec("printed", "gain", 2, 4, b), share) for b in (50, 100, 250)] == [20, 40, 100]
+    assert seed_size(CellSpec("printed", "algorithm1", 2, 4, 16), fixed) == 16  # capped by the budget
+    assert seed_size(CellSpec("printed", "algorithm1", 2, 4, 50), CellSettings(seed_images=2)) == 4  # the bootstrap
+
+
+def test_figure_against_images_used_puts_each_cell_at_its_image_count() -> None:
+    """``x = "images"``: a dynamic cell that stopped early sits at the images it used, its line runs
+    over the budgets; ``x = "budget"`` puts it at its budget."""
+    from n3dr.evaluate.experiment import load_experiment
+    from n3dr.evaluate.tables import figure_series
+
+    spec = load_experiment(PAPER)
+    fig = next(f for f in spec.figures if f.id == "images")
+    by_budget = next(f for f in spec.figures if f.id == "budget")
+    rows = []
+    for c in spec.grid():
+        used = c.budget if c.strategy == "static" else min(c.budget, 30 + c.budget // 10)
+        rows.append({"cell": c.id, "phase": "non-rt", "poses": "fused", "images": used, "chamfer_m": 0.01})
+    s = figure_series(fig, spec.base, rows)
+    assert set(s) == {"static", "algorithm1", "gain"}
+    assert [x for x, _ in s["static"]] == [50.0, 100.0, 150.0, 200.0, 250.0]
+    assert [x for x, _ in s["algorithm1"]] == [35.0, 40.0, 45.0, 50.0, 55.0]
+    b = figure_series(by_budget, spec.base, rows)
+    assert [x for x, _ in b["algorithm1"]] == [50.0, 100.0, 150.0, 200.0, 250.0]
