@@ -23,6 +23,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="DIR", help="output folder (default: experiments/<name>[-quick])")
     p.add_argument("--workers", type=int, metavar="N", help="local worker processes (default: the file's workers)")
     p.add_argument("--pools", metavar="DIR", help="where capture pools are cached (default: OUT/pools)")
+    p.add_argument("--seed", type=int, metavar="N",
+                   help="the virtual lab's seed for the capture pools (noise, textures) instead of the file's: "
+                        "the same grid on another sample (default OUT: experiments/<name>-seed<N>)")
 
 
 def run(args: argparse.Namespace, config: Any) -> int:
@@ -34,7 +37,10 @@ def run(args: argparse.Namespace, config: Any) -> int:
     spec = load_experiment(args.protocol, quick=args.quick)
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers {args.workers}: must be at least 1")
-    out = Path(args.out) if args.out else Path("experiments") / (spec.name + ("-quick" if args.quick else ""))
+    if args.seed is not None:
+        spec = spec.model_copy(update={"pool": spec.pool.model_copy(update={"seed": int(args.seed)})})
+    tag = spec.name + ("-quick" if args.quick else "") + (f"-seed{args.seed}" if args.seed is not None else "")
+    out = Path(args.out) if args.out else Path("experiments") / tag
     summary = run_experiment(spec, out, ray_address=args.ray, workers=args.workers,
                              pools_dir=Path(args.pools) if args.pools else None)
     con = Console()

@@ -145,7 +145,8 @@ def test_paper_grid_covers_the_protocol() -> None:
     assert {c.strategy for c in grid} == {"static", "algorithm1", "gain"}
     assert {c.uavs for c in grid} == {1, 2}
     assert {c.regions for c in grid} == {2, 4, 6, 8}
-    assert {c.budget for c in grid} == {50, 100, 150, 200, 250}
+    assert {c.budget for c in grid} >= {50, 100, 150, 200, 250}  # + table V's static counts
+    assert {c.budget for c in grid if c.strategy != "static"} == {50, 100, 150, 200, 250}
     assert {c.object for c in grid} == {"printed", "tall"}
     assert len({c.id for c in grid}) == len(grid)
 
@@ -182,3 +183,23 @@ def test_figure_against_images_used_puts_each_cell_at_its_image_count() -> None:
     assert [x for x, _ in s["algorithm1"]] == [35.0, 40.0, 45.0, 50.0, 55.0]
     b = figure_series(by_budget, spec.base, rows)
     assert [x for x, _ in b["algorithm1"]] == [50.0, 100.0, 150.0, 200.0, 250.0]
+
+
+def test_seed_option_runs_the_grid_on_another_lab_sample(monkeypatch, tmp_path) -> None:
+    """``--seed N`` replaces the pool's seed (so every pool and cell is a new sample) and, without
+    ``--out``, writes to experiments/<name>-seed<N>; the file's own seed otherwise."""
+    import n3dr.evaluate.experiment as E
+
+    seen = []
+
+    def fake_run(spec, out, **kw):
+        seen.append((spec.pool.seed, Path(out), E._settings_hash(spec)))
+        return {"cells": 0, "ran": 0, "resumed": 0, "elapsed_s": 0.0, "files": [], "failed": {}}
+
+    monkeypatch.setattr(E, "run_experiment", fake_run)
+    monkeypatch.chdir(tmp_path)
+    assert main(["experiment", str(PAPER), "--seed", "3"]) == 0
+    assert main(["experiment", str(PAPER), "--out", str(tmp_path / "o")]) == 0
+    (s3, out3, h3), (s0, out0, h0) = seen
+    assert (s3, out3) == (3, Path("experiments") / "paper-seed3")
+    assert (s0, out0) == (0, tmp_path / "o") and h3 != h0
