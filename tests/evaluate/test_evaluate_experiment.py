@@ -145,6 +145,61 @@ def test_paper_grid_covers_the_protocol() -> None:
     assert {c.strategy for c in grid} == {"static", "algorithm1", "gain"}
     assert {c.uavs for c in grid} == {1, 2}
     assert {c.regions for c in grid} == {2, 4, 6, 8}
-    assert {c.budget for c in grid} == {50, 100, 150, 200, 250}
+    assert {c.budget for c in grid} >= {50, 100, 150, 200, 250}  # + table V's static counts
+    assert {c.budget for c in grid if c.strategy != "static"} == {50, 100, 150, 200, 250}
     assert {c.object for c in grid} == {"printed", "tall"}
     assert len({c.id for c in grid}) == len(grid)
+
+
+def test_dynamic_seed_is_fixed_or_a_share_of_the_budget() -> None:
+    """``seed_images`` gives every budget the same static seed (the planner chooses the rest);
+    without it the seed is ``seed_fraction`` of the budget; always >= 2 per UAV, <= the budget."""
+    from n3dr.evaluate.cell import CellSettings, CellSpec, seed_size
+
+    fixed, share = CellSettings(seed_images=24), CellSettings(seed_fraction=0.4)
+    for b in (50, 100, 250):
+        assert seed_size(CellSpec("printed", "algorithm1", 2, 4, b), fixed) == 24
+    assert [seed_size(CellSpec("printed", "gain", 2, 4, b), share) for b in (50, 100, 250)] == [20, 40, 100]
+    assert seed_size(CellSpec("printed", "algorithm1", 2, 4, 16), fixed) == 16  # capped by the budget
+    assert seed_size(CellSpec("printed", "algorithm1", 2, 4, 50), CellSettings(seed_images=2)) == 4  # the bootstrap
+
+
+def test_figure_against_images_used_puts_each_cell_at_its_image_count() -> None:
+    """``x = "images"``: a dynamic cell that stopped early sits at the images it used, its line runs
+    over the budgets; ``x = "budget"`` puts it at its budget."""
+    from n3dr.evaluate.experiment import load_experiment
+    from n3dr.evaluate.tables import figure_series
+
+    spec = load_experiment(PAPER)
+    fig = next(f for f in spec.figures if f.id == "images")
+    by_budget = next(f for f in spec.figures if f.id == "budget")
+    rows = []
+    for c in spec.grid():
+        used = c.budget if c.strategy == "static" else min(c.budget, 30 + c.budget // 10)
+        rows.append({"cell": c.id, "phase": "non-rt", "poses": "fused", "images": used, "chamfer_m": 0.01})
+    s = figure_series(fig, spec.base, rows)
+    assert set(s) == {"static", "algorithm1", "gain"}
+    assert [x for x, _ in s["static"]] == [50.0, 100.0, 150.0, 200.0, 250.0]
+    assert [x for x, _ in s["algorithm1"]] == [35.0, 40.0, 45.0, 50.0, 55.0]
+    b = figure_series(by_budget, spec.base, rows)
+    assert [x for x, _ in b["algorithm1"]] == [50.0, 100.0, 150.0, 200.0, 250.0]
+
+
+def test_seed_option_runs_the_grid_on_another_lab_sample(monkeypatch, tmp_path) -> None:
+    """``--seed N`` replaces the pool's seed (so every pool and cell is a new sample) and, without
+    ``--out``, writes to experiments/<name>-seed<N>; the file's own seed otherwise."""
+    import n3dr.evaluate.experiment as E
+
+    seen = []
+
+    def fake_run(spec, out, **kw):
+        seen.append((spec.pool.seed, Path(out), E._settings_hash(spec)))
+        return {"cells": 0, "ran": 0, "resumed": 0, "elapsed_s": 0.0, "files": [], "failed": {}}
+
+    monkeypatch.setattr(E, "run_experiment", fake_run)
+    monkeypatch.chdir(tmp_path)
+    assert main(["experiment", str(PAPER), "--seed", "3"]) == 0
+    assert main(["experiment", str(PAPER), "--out", str(tmp_path / "o")]) == 0
+    (s3, out3, h3), (s0, out0, h0) = seen
+    assert (s3, out3) == (3, Path("experiments") / "paper-seed3")
+    assert (s0, out0) == (0, tmp_path / "o") and h3 != h0
