@@ -19,6 +19,12 @@ planned orbit), seed 0.
   object PSNR (pixels of the object mask, ray-cast from ``truth/object_mesh.ply`` at the true
   pose), full-frame PSNR / SSIM / LPIPS, the world-frame ``point_cloud.ply`` inside the object box
   against ``truth/object.ply`` (no alignment), and the time split SfM / fusion / NeRF / export.
+* ``loco-missions``: ``n3dr fly --sim --positioning loco`` (the closed loop, defaults) for each
+  of ``--seeds``, then ``fuse_session``: fused centre RMSE against the goal σ/2 per mission and
+  over the missions, the mission's duration, each UAV's mean positioning bias, and the error
+  expected from the lab's bias model (below). The offline capture of ``poses`` lasts 25 s, so
+  its fused error is the two UAVs' bias at take-off; a mission lasts minutes, and the world
+  frame the fusion fits averages the slowly drifting bias over it.
 """
 
 from __future__ import annotations
@@ -178,6 +184,89 @@ def bench_poses(work: Path, n_images: int) -> dict:
     return out
 
 
+def expected_mean_bias_rms_m(duration_s: float, n_uavs: int, bias_std_m: float, bias_tau_s: float) -> float:
+    """RMS length of the time-and-UAV mean of the virtual lab's Loco bias over a flight.
+
+    Each axis of each UAV's bias is an OU process (n3dr.sim.estimator); the UAVs are
+    independent (variance ÷ n), three axes (× 3). A world frame fitted to the UAVs' positions
+    over the flight inherits that mean.
+    """
+    from n3dr.sim.estimator import ou_window_mean_std
+
+    return float(np.sqrt(3.0 / n_uavs) * ou_window_mean_std(bias_std_m, bias_tau_s, duration_s))
+
+
+def bench_loco_missions(work: Path, seeds: list[int], max_images: int) -> dict:
+    """Closed-loop missions with Loco noise (one per seed), each fused: the world-frame error over missions."""
+    import subprocess
+
+    from n3dr.config import load_config
+    from n3dr.fusion.fuse import centre_errors, configured_mount, fuse_session, read_truth_frames
+    from n3dr.session import Session
+    from n3dr.sim.estimator import EstimatorParams
+
+    cfg = load_config()
+    p = EstimatorParams(positioning="loco")  # the lab's Loco model (n3dr.sim.lab uses its defaults)
+    sigma_m = float(np.sqrt(3 * (p.bias_std_m**2 + p.noise_std_m**2)))  # per-sample 3D RMS, outliers aside
+    rows = []
+    for seed in seeds:
+        sessions = work / f"loco_missions_{max_images}" / f"seed{seed}"
+        log = sessions.parent / f"fly_seed{seed}.log"
+        done = sorted(sessions.glob("*/frames.jsonl")) if sessions.exists() else []
+        if not done:
+            sessions.mkdir(parents=True, exist_ok=True)
+            cmd = [sys.executable, "-m", "n3dr", "fly", "--sim", "--uavs", "2", "--regions", "4", "--no-tui",
+                   "--sessions", str(sessions), "--max-images", str(max_images), "--positioning", "loco",
+                   "--set", f"sim.seed={seed}"]
+            t0 = time.perf_counter()
+            with open(log, "w") as f:
+                rc = subprocess.call(cmd, stdout=f, stderr=subprocess.STDOUT)
+            print(f"seed {seed}: n3dr fly exit {rc} in {time.perf_counter() - t0:.0f} s ({log})", flush=True)
+            done = sorted(sessions.glob("*/frames.jsonl"))
+            if not done:
+                rows.append({"seed": seed, "error": f"no session (exit {rc}, see {log})"})
+                continue
+        s = done[-1].parent
+        truth = read_truth_frames(s)
+        recs, _ = Session.open(s).read_frames()
+        stamps = np.array([r.t_capture for r in recs])
+        t1 = time.perf_counter()
+        r = fuse_session(s, cfg=cfg.fusion, sfm_cfg=cfg.sfm, work_dir=s / "nerf" / "sfm", log=print)
+        wall = time.perf_counter() - t1
+        e = centre_errors(r, truth)
+        vec = raw_vectors(s, truth, configured_mount(Session.open(s)))
+        raw = np.array([np.linalg.norm(v) for _, v in vec.values()])
+        bias = {str(k): np.mean([d for u, d in vec.values() if u == k], axis=0).tolist()
+                for k in sorted({u for u, _ in vec.values()})}
+        mean_bias = np.mean([np.asarray(b) for b in bias.values()], axis=0)
+        dur = float(stamps.max() - stamps.min()) if len(stamps) else 0.0
+        row = {"seed": seed, "session": str(s), "images_taken": r.n_taken, "images_used": len(r.frames),
+               "registered": r.n_registered, "sfm_source": r.sfm_source, "alignment": r.alignment,
+               "mission_duration_s": dur, "fused_centre_rmse_m": rmse(e), "fused_centre_max_m": float(e.max()),
+               "positioning_rmse_m": rmse(raw), "positioning_mean_bias_per_uav_m": bias,
+               "mean_of_uav_biases_norm_m": float(np.linalg.norm(mean_bias)),
+               "fused_rmse_after_sim3_to_truth_m": after_sim3_to_truth(r, truth),
+               "expected_world_frame_error_m": expected_mean_bias_rms_m(dur, len(bias), p.bias_std_m, p.bias_tau_s),
+               "goal_m": rmse(raw) / 2, "fuse_session_wall_s": wall}
+        row["goal_met"] = bool(row["fused_centre_rmse_m"] <= row["goal_m"])
+        rows.append(row)
+        print(json.dumps({k: row[k] for k in ("seed", "mission_duration_s", "images_used", "registered",
+                                              "fused_centre_rmse_m", "positioning_rmse_m", "goal_m",
+                                              "expected_world_frame_error_m", "goal_met")}), flush=True)
+    ok = [x for x in rows if "fused_centre_rmse_m" in x]
+    summary = {}
+    if ok:
+        fused = np.array([x["fused_centre_rmse_m"] for x in ok])
+        pos = np.array([x["positioning_rmse_m"] for x in ok])
+        summary = {"missions": len(ok), "fused_rms_over_missions_m": rmse(fused),
+                   "positioning_rms_over_missions_m": rmse(pos), "goal_m": rmse(pos) / 2,
+                   "goal_met_over_missions": bool(rmse(fused) <= rmse(pos) / 2),
+                   "missions_meeting_goal": int(sum(x["goal_met"] for x in ok)),
+                   "expected_world_frame_error_m": rmse([x["expected_world_frame_error_m"] for x in ok])}
+    return {"max_images": max_images, "seeds": seeds, "sigma_model_m": sigma_m, "bias_std_m": p.bias_std_m,
+            "bias_tau_s": p.bias_tau_s, "missions": rows, "summary": summary}
+
+
 def object_psnr(run: Path, session: Path, metrics: dict) -> dict:
     """Held-out PSNR over the object's pixels (mask ray-cast from truth/object_mesh.ply at the true pose)."""
     import cv2
@@ -248,7 +337,9 @@ def bench_nerf(work: Path, n_images: int, scene: str, minutes: float) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", type=Path, help="write the results here")
-    ap.add_argument("--part", choices=["poses", "nerf", "all"], default="all")
+    ap.add_argument("--part", choices=["poses", "nerf", "all", "loco-missions"], default="all")
+    ap.add_argument("--seeds", default="0,1,2", help="loco-missions: virtual-lab seeds, one mission each")
+    ap.add_argument("--mission-images", type=int, default=100, help="loco-missions: image budget of each mission")
     ap.add_argument("--n-images", type=int, default=250)
     ap.add_argument("--nerf-minutes", type=float, default=10.0, help="cpu-preset budget on printed (the issue: 10)")
     ap.add_argument("--fscore-minutes", type=float, default=3.0, help="cpu-preset budget on tall (F-score only)")
@@ -264,6 +355,9 @@ def main(argv: list[str] | None = None) -> int:
         for i, scene in enumerate(a.scenes.split(",")):
             res["nerf"].append(bench_nerf(a.work, a.n_images, scene, a.nerf_minutes if i == 0 else a.fscore_minutes))
             print(json.dumps({k: res["nerf"][-1][k] for k in ("scene", "held_out", "object", "point_cloud_world", "timings_s")}))
+    if a.part == "loco-missions":
+        res["loco_missions"] = bench_loco_missions(a.work, [int(x) for x in a.seeds.split(",")], a.mission_images)
+        print(json.dumps(res["loco_missions"]["summary"]))
     if a.json:
         a.json.parent.mkdir(parents=True, exist_ok=True)
         a.json.write_text(json.dumps(res, indent=1, default=float))

@@ -43,6 +43,19 @@ def _ou_step(x: np.ndarray, std: float, tau_s: float, dt_s: float, rng: np.rando
     return a * x + std * math.sqrt(max(0.0, 1 - a * a)) * rng.standard_normal(x.shape)
 
 
+def ou_window_mean_std(std: float, tau_s: float, window_s: float) -> float:
+    """Standard deviation of the mean of a stationary OU process (std ``std``, time constant
+    ``tau_s``) over a window of ``window_s`` seconds: σ · sqrt(2 (τ/T)² (T/τ − 1 + e^(−T/τ))).
+
+    σ for a window much shorter than τ, σ · sqrt(2τ/T) for a long one. This is how much of the
+    Loco bias survives in anything averaged over a flight (a world frame fitted to it).
+    """
+    r = max(float(window_s), 1e-9) / max(float(tau_s), 1e-9)
+    if r < 1e-4:
+        return float(std)
+    return float(std * math.sqrt(2.0 / r**2 * (r - 1.0 + math.exp(-r))))
+
+
 class Estimator:
     """Per-UAV estimate generator. ``update(dt, ...)`` is called at the physics rate."""
 

@@ -16,7 +16,7 @@ from n3dr.sim.dynamics import (
     _poly7_coeffs,
     _poly_eval,
 )
-from n3dr.sim.estimator import Estimator, EstimatorParams
+from n3dr.sim.estimator import Estimator, EstimatorParams, _ou_step, ou_window_mean_std
 
 
 def test_poly7_boundary_conditions():
@@ -152,3 +152,23 @@ def test_estimator_reset_variance_converges():
     # cflib's reset_estimator waits for max-min < 0.001 over 10 samples at 2 Hz: satisfied within ~2 s
     assert max(vs[100:]) - min(vs[100:]) < 0.02
     assert math.isfinite(vs[-1])
+
+
+@pytest.mark.parametrize("window_s", [5.0, 25.0, 120.0])
+def test_ou_window_mean_std_matches_the_simulated_bias(window_s):
+    """The Loco bias's mean over a flight (what a fitted world frame inherits), against 4,000
+    simulated OU paths stepped as the lab steps them (0.1 s). 4,000 samples give the sample
+    std to ±2.2 % (1σ); 7 % is > 3σ."""
+    rng = np.random.default_rng(3)
+    std, tau, dt = 0.05, 20.0, 0.1
+    x = rng.normal(0, std, 4000)
+    acc = np.zeros_like(x)
+    n = int(round(window_s / dt))
+    for _ in range(n):
+        acc += x
+        x = _ou_step(x, std, tau, dt, rng)
+    measured = float(np.std(acc / n))
+    expected = ou_window_mean_std(std, tau, window_s)
+    assert measured == pytest.approx(expected, rel=0.07)
+    assert ou_window_mean_std(std, tau, 1e-6) == pytest.approx(std)
+    assert ou_window_mean_std(std, tau, 2000.0) == pytest.approx(std * math.sqrt(2 * tau / 2000.0), rel=0.02)
