@@ -196,12 +196,36 @@ def expected_mean_bias_rms_m(duration_s: float, n_uavs: int, bias_std_m: float, 
     return float(np.sqrt(3.0 / n_uavs) * ou_window_mean_std(bias_std_m, bias_tau_s, duration_s))
 
 
+def truth_by_stamp(session: Path) -> dict[str, np.ndarray]:
+    """True camera pose per stored image of a mission session: the lab's truth frame of the same
+    UAV nearest the image's capture stamp (the lab records every streamed frame; the daemon
+    stores some; stamps agree within a few ms)."""
+    from n3dr.session import Session, read_jsonl
+
+    truth = read_jsonl(session / "truth" / "frames.jsonl").records
+    by_uav: dict[int, tuple[np.ndarray, list]] = {}
+    for k in sorted({int(d["uav"]) for d in truth}):
+        ds = sorted((d for d in truth if int(d["uav"]) == k), key=lambda d: d["t_capture"])
+        by_uav[k] = (np.array([d["t_capture"] for d in ds]), ds)
+    recs, _ = Session.open(session).read_frames()
+    out = {}
+    for r in recs:
+        if r.uav not in by_uav:
+            continue
+        ts, ds = by_uav[r.uav]
+        i = int(np.clip(np.searchsorted(ts, r.t_capture), 1, len(ts) - 1))
+        j = i if abs(ts[i] - r.t_capture) < abs(ts[i - 1] - r.t_capture) else i - 1
+        if abs(ts[j] - r.t_capture) < 0.05:
+            out[r.file] = np.asarray(ds[j]["T_world_cam"], float)
+    return out
+
+
 def bench_loco_missions(work: Path, seeds: list[int], max_images: int) -> dict:
     """Closed-loop missions with Loco noise (one per seed), each fused: the world-frame error over missions."""
     import subprocess
 
     from n3dr.config import load_config
-    from n3dr.fusion.fuse import centre_errors, configured_mount, fuse_session, read_truth_frames
+    from n3dr.fusion.fuse import centre_errors, configured_mount, fuse_session
     from n3dr.session import Session
     from n3dr.sim.estimator import EstimatorParams
 
@@ -227,7 +251,7 @@ def bench_loco_missions(work: Path, seeds: list[int], max_images: int) -> dict:
                 rows.append({"seed": seed, "error": f"no session (exit {rc}, see {log})"})
                 continue
         s = done[-1].parent
-        truth = read_truth_frames(s)
+        truth = truth_by_stamp(s)
         recs, _ = Session.open(s).read_frames()
         stamps = np.array([r.t_capture for r in recs])
         t1 = time.perf_counter()
