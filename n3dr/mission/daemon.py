@@ -108,6 +108,8 @@ class MissionDaemon:
         self.covered_regions: frozenset[int] = frozenset()
         """Regions not to capture in: the latest decision has them covered or photographed (f_k ≥ f_min)."""
         self.capture_positions: list[tuple[float, float, float]] = []
+        self.capture_uavs: list[int] = []
+        """The UAV of each capture position (the arc rule's rings)."""
         """Where every stored image was taken: the planner's view rule counts these, not the SfM's registrations."""
         self._stored: asyncio.Queue[StoredFrame] = asyncio.Queue(maxsize=m.image_budget + 8)
         self._clouds: asyncio.Queue[tuple[Any, float]] = asyncio.Queue(maxsize=1)
@@ -255,6 +257,7 @@ class MissionDaemon:
 
     def _on_stored(self, fr: StoredFrame) -> None:
         self.capture_positions.append(tuple(float(v) for v in fr.prior_m))
+        self.capture_uavs.append(int(fr.uav))
         try:
             self._stored.put_nowait(fr)
         except asyncio.QueueFull:  # cannot happen: the queue holds the whole budget
@@ -370,7 +373,8 @@ class MissionDaemon:
                 continue
             t0 = time.monotonic()
             try:
-                d = await self.manager.decide_now(replace(inp, capture_centers_m=_array(self.capture_positions)))
+                d = await self.manager.decide_now(replace(inp, capture_centers_m=_array(self.capture_positions),
+                                                          capture_uavs=tuple(self.capture_uavs)))
             except PlanningError as e:
                 self.session.journal_event("planning_error", iteration=inp.iteration, error=e.one_line())
                 continue

@@ -99,11 +99,12 @@ def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeom
                holds: np.ndarray | None = None) -> SafePlan | None:
     """The shortest safe plan that sends UAV ``states[i]`` to region ``regions[i]``, or None.
 
-    Each UAV holds (and slow-orbits) at its region's centre, or at ``holds[k]`` (R,) azimuth,
-    rad, where that is finite (the middle of the region's largest hole between captures)."""
+    Each UAV holds (and slow-orbits) at its region's centre, or at ``holds[i, k]`` ((U, R)
+    azimuth, rad, UAV ``states[i]``) where that is finite (the middle of the region's largest hole
+    between captures)."""
     u = len(states)
-    hold = [float(holds[k]) if holds is not None and np.isfinite(holds[k]) else float(geom.region_center_azimuth(k))
-            for k in regions]
+    hold = [float(holds[i, k]) if holds is not None and np.isfinite(holds[i, k]) else float(geom.region_center_azimuth(k))
+            for i, k in enumerate(regions)]
     zs = [geom.uav_altitude_m(s.uav) for s in states]
     amps = slow_orbit_amplitude(geom, hold, zs, limits)
     timings: list[tuple[int, ...] | None] = [None] + list(itertools.permutations(range(u))) if u > 1 else [None]
@@ -182,12 +183,15 @@ def assign(states: list[UavState], candidates: Iterable[tuple[int, ...]], geom: 
 def ranked_tuples(priority: np.ndarray, states: list[UavState], geom: OrbitGeometry) -> list[tuple[int, ...]]:
     """Ordered region tuples (one distinct region per UAV), best first.
 
-    ``priority`` (R,) ranks regions (lower is more urgent, e.g. the score S_k). Tuples are
-    ordered by the sorted priorities of their regions (the U most urgent regions first; equal
-    scores tie), then by total travel, then lexicographically — so the result is deterministic.
+    ``priority`` (R,) ranks regions (lower is more urgent, e.g. the score S_k), or (U, R) ranks
+    each UAV in each region (what that UAV can add there). Tuples are ordered by the sorted
+    priorities of their (UAV, region) pairs (the U most urgent first; equal scores tie), then by
+    total travel, then lexicographically — so the result is deterministic.
     """
     r = geom.regions
     u = len(states)
+    pr = np.broadcast_to(np.asarray(priority, dtype=float), (u, r))
     tuples = list(itertools.permutations(range(r), u))
     trav = {(i, k): travel_m(s, k, geom) for i, s in enumerate(states) for k in range(r)}
-    return sorted(tuples, key=lambda t: (sorted(float(priority[k]) for k in t), round(sum(trav[(i, k)] for i, k in enumerate(t)), 9), t))
+    return sorted(tuples, key=lambda t: (sorted(float(pr[i, k]) for i, k in enumerate(t)),
+                                         round(sum(trav[(i, k)] for i, k in enumerate(t)), 9), t))

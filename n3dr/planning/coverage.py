@@ -51,6 +51,8 @@ class CoverageInput:
             or None: the view rule (:mod:`~n3dr.planning.view_coverage`) then uses the registered
             cameras. The live SfM registers a new region's images late; what has been photographed
             is known when the image is stored.
+        capture_uavs: (C,) the UAV index of each capture position, or None: the arc rule's rings
+            (:mod:`~n3dr.planning.view_coverage`) are then found from the heights.
     """
 
     points_m: np.ndarray
@@ -58,6 +60,7 @@ class CoverageInput:
     camera_centers_m: np.ndarray | None = None
     iteration: int | None = None
     capture_centers_m: np.ndarray | None = None
+    capture_uavs: tuple[int, ...] | np.ndarray | None = None
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,7 @@ from n3dr.planning.view_coverage import (
     arc_coverage,
     arc_hold_azimuths,
     hull_view_coverage,
+    ring_of,
 )
 from n3dr.planning.waypoints import Limits, Waypoint
 
@@ -104,6 +105,8 @@ class PlannerSettings:
     view_max_gap_deg: float = 0.0
     """algorithm1 with the view rule: largest gap between capture azimuths on a photographed
     region's arc, degrees (0: no arc rule; :func:`~n3dr.planning.view_coverage.arc_coverage`)."""
+    view_max_ring_gap_deg: float = 0.0
+    """The same for each ring's (UAV altitude's) own captures, with two or more UAVs (0: off)."""
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
@@ -175,6 +178,7 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         view_max_incidence_deg=p.view_max_incidence_deg,
         view_min_spread_deg=p.view_min_spread_deg,
         view_max_gap_deg=p.view_max_gap_deg,
+        view_max_ring_gap_deg=p.view_max_ring_gap_deg,
     )
 
 
@@ -325,6 +329,49 @@ def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInp
                               min_spread_deg=settings.view_min_spread_deg)
 
 
+def _hole(arc: np.ndarray) -> np.ndarray:
+    """a_k as a coverage ratio: 1 once the arc has no hole (a_k = 1 up to rounding)."""
+    return np.where(arc >= 1.0 - 1e-9, 1.0, arc)
+
+
+def _arc_rule(inp: CoverageInput, centroid_m: np.ndarray, settings: PlannerSettings,
+              states: list[UavState]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The arc rule (:mod:`~n3dr.planning.view_coverage`): ``(a_k (R,), that of every capture (R,),
+    that of each UAV ring (U, R), where each UAV holds in each region (U, R) azimuth rad, NaN: the
+    region's centre)``.
+
+    a_k is the smaller of the arc coverage of every capture (gap ``view_max_gap_deg``) and of each
+    ring's captures (gap ``view_max_ring_gap_deg``; a ring is a UAV's altitude, a capture belongs
+    to the UAV that took it, ``inp.capture_uavs``, else to a ring by its height,
+    :func:`~n3dr.planning.view_coverage.ring_of`); with one UAV or the ring gap 0 only the first
+    counts."""
+    g = settings.geom
+    cams = _view_cameras(inp)
+    arc = arc_coverage(cams, centroid_m, g, settings.view_max_gap_deg)
+    u = len(states)
+    ring_arc = np.ones((u, g.regions))
+    groups: list[list[tuple[np.ndarray, float]]] = [[(cams, settings.view_max_gap_deg)] for _ in range(u)]
+    if u > 1 and settings.view_max_ring_gap_deg > 0:
+        uavs = _view_uavs(inp, len(cams))
+        if uavs is not None:  # by the UAV that took it; captures of a UAV no longer flying: no ring
+            index = {st.uav: i for i, st in enumerate(states)}
+            ring = np.array([index.get(int(v), -1) for v in uavs], dtype=int)
+        else:
+            ring = ring_of(cams, [g.uav_altitude_m(st.uav) for st in states])
+        for i in range(u):
+            ring_arc[i] = arc_coverage(cams[ring == i], centroid_m, g, settings.view_max_ring_gap_deg)
+            groups[i].append((cams[ring == i], settings.view_max_ring_gap_deg))
+    holds = np.stack([arc_hold_azimuths(grp, centroid_m, g) for grp in groups])
+    return np.minimum(arc, ring_arc.min(axis=0)), arc, ring_arc, holds
+
+
+def _view_uavs(inp: CoverageInput, n: int) -> np.ndarray | None:
+    """(n,) the UAV of each of :func:`_view_cameras`'s positions when the input says (capture positions only)."""
+    if inp.capture_centers_m is None or inp.capture_uavs is None or len(inp.capture_uavs) != n:
+        return None
+    return np.asarray(inp.capture_uavs, dtype=int)
+
+
 def _view_cameras(inp: CoverageInput) -> np.ndarray | None:
     """(C, 3) where the images were taken (capture positions, else the registered cameras), or None."""
     src = inp.capture_centers_m if inp.capture_centers_m is not None else inp.camera_centers_m
@@ -384,6 +431,7 @@ def decide(
     points, taus, stats = region_scores(prep, settings, inp.camera_centers_m)
     centers = [tuple(float(v) for v in g.orbit_point(float(g.region_center_azimuth(k)), g.altitude_m)) for k in range(g.regions)]
 
+    holds = None  # algorithm1's arc rule: where each UAV holds in each region
     if policy == "gain":
         good = well_triangulated(
             prep.points_m,
@@ -408,19 +456,22 @@ def decide(
         ratio = ratio_s if seen is None else np.minimum(ratio_s, seen / settings.view_min_fraction)
         arc = None
         if seen is not None and settings.view_max_gap_deg > 0:  # even arc sampling, no holes
-            arc = arc_coverage(_view_cameras(inp), c, g, settings.view_max_gap_deg)
-            ratio = np.minimum(ratio, np.where(arc >= 1.0 - 1e-9, 1.0, arc))
-            holds = arc_hold_azimuths(_view_cameras(inp), c, g)
+            arc, pooled_arc, ring_arc, holds = _arc_rule(inp, c, settings, states)
+        # per UAV: how far region k is from photographed by what that UAV can add (U, R)
+        ratio_u = np.broadcast_to(ratio, (len(states), g.regions))
+        if arc is not None:
+            ratio_u = np.minimum(ratio_u, np.minimum(_hole(pooled_arc)[None, :], _hole(ring_arc)))
+            ratio = np.minimum(ratio, _hole(arc))
         covered = ratio >= 1.0
         photographed = np.zeros(g.regions, bool) if seen is None else seen >= settings.view_min_fraction
         if arc is not None:
             photographed &= arc >= 1.0 - 1e-9
         terminate = bool(covered.all())
-        # worst first: regions still to photograph (by ratio), then those photographed and waiting
-        # for the SfM's points (flying there adds no image), then the covered ones
-        need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s, ratio))
+        # worst first: regions still to photograph (by ratio, for the UAV that can fill them), then
+        # those photographed and waiting for the SfM's points (flying there adds no image), then the
+        # covered ones
+        need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s, ratio_u))
 
-    holds = None if policy != "algorithm1" or arc is None else np.where(arc >= 1.0 - 1e-9, np.nan, holds)
     safe: SafePlan | None = None
     if policy == "static":
         terminate = static_steps_done >= int(np.ceil(settings.static_laps * g.regions / len(states)))

@@ -34,6 +34,13 @@ capture azimuth about C_obj (captures just beyond the region's edge count for it
 means no gap between neighbouring capture azimuths on the arc exceeds ``max_gap_deg``. The
 largest hole is also where the planner sends the UAV (:func:`arc_hold_azimuths`).
 
+Per ring (``planning.view_max_ring_gap_deg``): with two UAVs each flies its own altitude (Δz
+apart), and surfaces that face down or up — the engraved letters' ceilings and floors — are seen
+from one altitude only (measured on the printed block: the static orbit's lower-ring images alone
+see 28 % of the down-facing surface, the upper ones 7 %; algorithm1, each UAV flying two of the
+four quadrants, reached 0.20 where static's 0.29). So each ring's captures on the region's arc must
+also leave no gap above the ring gap, and the UAV of the ring with the hole is sent there.
+
 Algorithm 1 then terminates when every S_k ≥ τ_k, every f_k ≥ ``planning.view_min_fraction`` and
 every a_k = 1; the worst region (smallest min(S_k/τ_k, f_k/f_min, a_k)) is flown first.
 """
@@ -168,23 +175,49 @@ def arc_coverage(capture_centers_m: np.ndarray, centroid_m: np.ndarray, geom: Or
     return out
 
 
-def arc_hold_azimuths(capture_centers_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry,
-                      step_deg: float = 0.25) -> np.ndarray:
-    """(R,) azimuth (rad) of the point of each region's arc farthest from every capture azimuth
-    (the middle of its largest hole; the region's centre when it has no capture at all, or when
-    its arc is sampled evenly enough that the centre is as far): where a UAV sent to fill the
-    region holds and slow-orbits."""
+def ring_of(capture_centers_m: np.ndarray, ring_altitudes_m: list[float], iterations: int = 10) -> np.ndarray:
+    """(C,) ring (index into ``ring_altitudes_m``, the UAVs' altitudes) of each capture by its height:
+    1-D k-means started at the ring altitudes, so a common bias of the heights (Loco: several cm,
+    as much as half of Δz) does not move captures to the other ring."""
     cams = np.asarray(capture_centers_m, dtype=float).reshape(-1, 3)
-    cams = cams[np.isfinite(cams).all(axis=1)]
-    centres = np.asarray(geom.region_center_azimuth(np.arange(geom.regions)), dtype=float)
+    mid = np.asarray(ring_altitudes_m, dtype=float).copy()
     if not len(cams):
-        return centres
-    az = azimuths(cams, centroid_m)
-    out = centres.copy()
+        return np.zeros(0, int)
+    z = cams[:, 2]
+    ring = np.argmin(np.abs(z[:, None] - mid[None, :]), axis=1)
+    for _ in range(iterations):
+        for i in range(len(mid)):
+            if (ring == i).any():
+                mid[i] = z[ring == i].mean()
+        new = np.argmin(np.abs(z[:, None] - mid[None, :]), axis=1)
+        if np.array_equal(new, ring):
+            break
+        ring = new
+    return ring
+
+
+def arc_hold_azimuths(groups: list[tuple[np.ndarray, float]], centroid_m: np.ndarray, geom: OrbitGeometry,
+                      step_deg: float = 0.25) -> np.ndarray:
+    """(R,) where a UAV sent to each region holds and slow-orbits: the point of the region's arc
+    farthest beyond half its allowed gap from the captures, over every ``(capture centres (C, 3),
+    max gap deg)`` of ``groups`` (the middle of the largest hole); NaN where no group has a hole
+    there (the region's centre is used), the centre where a group has no capture at all."""
+    centres = np.asarray(geom.region_center_azimuth(np.arange(geom.regions)), dtype=float)
+    out = np.full(geom.regions, np.nan)
     for k in range(geom.regions):
         arc = _region_arc(geom, k, step_deg)
-        d = _arc_distance_deg(arc, az)
-        d_centre = _arc_distance_deg(centres[k : k + 1], az)[0]
-        if d.max() > d_centre + 1e-9:
-            out[k] = arc[int(np.argmax(d))]
+        excess = np.full(len(arc), -np.inf)
+        for cams, gap in groups:
+            cams = np.asarray(cams, dtype=float).reshape(-1, 3)
+            cams = cams[np.isfinite(cams).all(axis=1)]
+            if gap <= 0:
+                continue
+            if not len(cams):
+                excess[:] = np.inf
+                break
+            excess = np.maximum(excess, _arc_distance_deg(arc, azimuths(cams, centroid_m)) - 0.5 * gap)
+        if np.isinf(excess).all() and excess[0] > 0:
+            out[k] = centres[k]
+        elif excess.max() > 1e-9:
+            out[k] = arc[int(np.argmax(excess))]
     return out

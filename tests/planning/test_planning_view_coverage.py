@@ -4,6 +4,8 @@ noisy points, normals estimated by the planner, registered cameras placed by han
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -15,6 +17,7 @@ from n3dr.planning.view_coverage import (
     arc_hold_azimuths,
     hull_view_coverage,
     ray_spread_deg,
+    ring_of,
     seen_mask,
 )
 
@@ -142,9 +145,10 @@ def test_arc_coverage_is_the_arc_within_half_the_largest_gap_of_a_capture() -> N
     holed = at(np.array([0.0, 10.0, 20.0, 30.0, 70.0, 80.0, 90.0]))
     a = arc_coverage(holed, c, g, 12.0)
     assert a[0] == pytest.approx(1 - 28 / 90, abs=0.01) and a[2] == 0.0
-    hold = np.degrees(arc_hold_azimuths(holed, c, g))
+    hold = np.degrees(arc_hold_azimuths([(holed, 12.0)], c, g))
     assert hold[0] == pytest.approx(50.0, abs=0.3)  # the middle of the hole
-    assert hold[2] == pytest.approx(225.0, abs=0.3)  # no capture near: the centre (equally far everywhere)
+    assert hold[2] == pytest.approx(225.0, abs=0.3)  # no capture near: the point farthest from them
+    assert np.isnan(arc_hold_azimuths([(even, 12.0)], c, g)).all()  # no hole anywhere: the centres
     # a capture just beyond the region's edge covers that edge; none at all: 0; the rule off: 1
     edge = at(np.array([-5.0, 5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0, 85.0, 95.0]))
     assert arc_coverage(edge, c, g, 12.0)[0] == 1.0
@@ -176,3 +180,51 @@ def test_a_region_with_a_hole_in_its_arc_is_not_photographed_and_the_uav_is_sent
     filled = np.concatenate([cams, _cams(np.deg2rad(28.0), np.deg2rad(62.0), 7, 0.35)])
     done = decide(CoverageInput(_sfm(surface, filled, 31), camera_centers_m=filled), states, make_settings(**GEOM))
     assert done.regions[0].arc == 1.0 and done.regions[0].photographed
+
+
+def test_with_two_uavs_each_altitude_samples_every_region_and_the_uav_of_the_ring_with_the_hole_goes(make_settings, surface) -> None:
+    """UAV 0 flies at 0.3 m, UAV 1 at 0.4 m (Δz). Every region is sampled every 6 degrees by the
+    two together, but region 2 only by UAV 0's altitude: the down- and up-facing surfaces of a
+    relief are seen from one altitude each, so region 2 is not photographed until UAV 1's ring has
+    no gap above view_max_ring_gap_deg there, and the plan sends UAV 1 (not UAV 0) to region 2."""
+    s = make_settings(**GEOM)
+    assert (s.view_max_gap_deg, s.view_max_ring_gap_deg) == (20.0, 30.0)
+    low = _cams(np.deg2rad(1.0), np.deg2rad(359.0), 60, 0.3)
+    high = np.concatenate([_cams(np.deg2rad(3.0), np.deg2rad(177.0), 15, 0.4), _cams(np.deg2rad(273.0), np.deg2rad(357.0), 8, 0.4)])
+    cams = np.concatenate([low, high])
+    inp = CoverageInput(_sfm(surface, cams, 41), camera_centers_m=cams)
+    states = opposing_starts(s.geom, 2)
+    assert [st.position_m[2] for st in states] == pytest.approx([0.3, 0.4])
+    d = decide(inp, states, s)
+    assert [r.photographed for r in d.regions] == [True, True, False, True], [(r.seen, r.arc) for r in d.regions]
+    assert d.regions[2].arc < 0.5 and not d.terminate
+    to2 = [p for p in d.plans if p.region == 2]
+    assert len(to2) == 1 and to2[0].uav == 1, [(p.uav, p.region) for p in d.plans]
+    hold = np.degrees(np.arctan2(to2[0].position_m[1], to2[0].position_m[0])) % 360
+    assert 190.0 < hold < 260.0, hold  # inside the hole of UAV 1's ring (177-273 degrees)
+    # one UAV: no rings, the pooled arc is complete, region 2 photographed
+    one = decide(inp, states[:1], s)
+    assert one.regions[2].photographed and one.regions[2].arc == 1.0
+    # UAV 1 samples region 2 every ~24 degrees: done
+    more = np.concatenate([cams, _cams(np.deg2rad(200.0), np.deg2rad(250.0), 3, 0.4)])
+    done = decide(CoverageInput(_sfm(surface, more, 41), camera_centers_m=more), states, s)
+    assert done.regions[2].photographed and done.regions[2].arc == 1.0
+
+
+def test_captures_belong_to_the_uav_that_took_them_else_to_a_ring_by_height(make_settings, surface) -> None:
+    """Loco heights are biased by several cm (a replay: UAV 0's cameras at 1.027-1.063 m, UAV 1's at
+    1.13-1.165 m, for UAV altitudes 1.011 and 1.111): the nearest altitude would put some of UAV 0's
+    images on UAV 1's ring, the k-means from the altitudes does not."""
+    z0, z1 = np.linspace(1.027, 1.063, 30), np.linspace(1.13, 1.165, 30)
+    cams = np.stack([np.ones(60), np.zeros(60), np.r_[z0, z1]], axis=1)
+    assert (np.argmin(np.abs(cams[:, 2:3] - np.array([[1.011, 1.111]])), axis=1)[:30] == 1).any()
+    np.testing.assert_array_equal(ring_of(cams, [1.011, 1.111]), np.r_[np.zeros(30, int), np.ones(30, int)])
+    # the daemon says which UAV took each image: that decides, whatever the heights
+    s = make_settings(**GEOM)
+    low = _cams(np.deg2rad(1.0), np.deg2rad(359.0), 60, 0.3)
+    inp = CoverageInput(_sfm(surface, low, 43), camera_centers_m=low, capture_centers_m=low)
+    states = opposing_starts(s.geom, 2)
+    by_height = decide(inp, states, s)  # every capture at UAV 0's altitude: UAV 1's ring is empty
+    assert not any(r.photographed for r in by_height.regions)
+    told = decide(dataclasses.replace(inp, capture_uavs=(0, 1) * 30), states, s)  # alternate images by UAV 1
+    assert all(r.photographed for r in told.regions), [r.arc for r in told.regions]
