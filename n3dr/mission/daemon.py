@@ -34,7 +34,13 @@ from n3dr.config import N3drConfig
 from n3dr.link.aideck import ImageStream
 from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_TUMBLED, UavLink
 from n3dr.link.hub import PoseHistory
-from n3dr.mission.geometry import section_of, start_azimuth, static_spacing_rad
+from n3dr.mission.geometry import (
+    as_points,
+    cloud_extent_xy,
+    section_of,
+    start_azimuth,
+    static_spacing_rad,
+)
 from n3dr.mission.pilot import CAPTURING, Pilot, PilotSettings, PilotState
 from n3dr.mission.recorder import FrameRecorder, StoredFrame, cancel_requested
 from n3dr.mission.results import COMPLETED, MissionResult, UavView
@@ -103,8 +109,12 @@ class MissionDaemon:
             radius_m=float(self.orbit.radius_m), section_of=self.section_of, on_stored=self._on_stored,
             capture_latency_s=m.camera.capture_latency_s, center_m=tuple(float(v) for v in self.geom.center_m),
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
-            novel_only=self.policy != "static" and f.capture_novel_only,
+            novel_only=self.policy != "static" and f.capture_novel_only, on_run_end=self._on_run_end,
         )
+        self._run_ended: set[int] = set()
+        """UAVs whose run of new images ended (``FrameRecorder.on_run_end``), merged once their last
+        stored image is submitted."""
+        self._submitting = False
         self.covered_regions: frozenset[int] = frozenset()
         """Regions not to capture in: the latest decision has them covered or photographed (f_k ≥ f_min)."""
         self.capture_positions: list[tuple[float, float, float]] = []
@@ -337,9 +347,26 @@ class MissionDaemon:
             fr = await self._stored.get()
             kw: dict[str, Any] = ({"prior_T_world_cam": fr.prior_T_world_cam, "prior_source": fr.prior_source}
                                   if extended else {})
-            await self.sfm.submit(Frame(fr.key, fr.path, fr.uav, fr.section, fr.camera, fr.prior_m, **kw))
+            self._submitting = True
+            try:
+                await self.sfm.submit(Frame(fr.key, fr.path, fr.uav, fr.section, fr.camera, fr.prior_m, **kw))
+            finally:
+                self._submitting = False
             if fr.last_of_section:  # merge the section now, not when the pose feed sees the crossing later
                 self.sfm.note_last_image(fr.uav, min_images=self._last_image_min)
+            self._flush_run_ends()
+
+    def _on_run_end(self, uav: int) -> None:
+        self._run_ended.add(uav)
+        self._flush_run_ends()
+
+    def _flush_run_ends(self) -> None:
+        """Merge the images of UAVs whose run ended, once every stored image is submitted."""
+        if self._submitting or not self._stored.empty() or self.sfm is None:
+            return
+        for uav in sorted(self._run_ended):
+            self.sfm.note_last_image(uav, min_images=self._last_image_min, trigger="run_end")
+        self._run_ended.clear()
 
     async def _merges(self) -> None:
         from n3dr.planning.adapter import sfm_update
@@ -359,7 +386,7 @@ class MissionDaemon:
             except Exception as e:  # an unreadable cloud: journaled, the loop goes on
                 self.session.journal_event("planning_error", iteration=mo.iteration, error=f"{type(e).__name__}: {e}"[:200])
                 continue
-            self.cloud_extent = _extent(inp.points_m, self.center_m, self.m.r_filter_m)
+            self.cloud_extent = cloud_extent_xy(inp.points_m, self.center_m, self.m.r_filter_m)
             with contextlib.suppress(asyncio.QueueEmpty):
                 self._clouds.get_nowait()  # latest cloud wins
             self._clouds.put_nowait((inp, t_last_in))
@@ -373,7 +400,7 @@ class MissionDaemon:
                 continue
             t0 = time.monotonic()
             try:
-                d = await self.manager.decide_now(replace(inp, capture_centers_m=_array(self.capture_positions),
+                d = await self.manager.decide_now(replace(inp, capture_centers_m=as_points(self.capture_positions),
                                                           capture_uavs=tuple(self.capture_uavs)))
             except PlanningError as e:
                 self.session.journal_event("planning_error", iteration=inp.iteration, error=e.one_line())
@@ -546,18 +573,6 @@ class MissionDaemon:
         }
 
 
-def _extent(points_m: Any, center_m: tuple[float, float, float], r_m: float) -> tuple[tuple[float, float], tuple[float, float]] | None:
-    """x/y extent (2nd–98th percentile) of the cloud's points within ``r_m`` of the orbit centre (the dashboard's map)."""
-    import numpy as np
-
-    p = np.asarray(points_m, float).reshape(-1, 3)
-    p = p[np.linalg.norm(p - np.asarray(center_m), axis=1) < r_m]
-    if len(p) < 10:
-        return None
-    lo, hi = np.percentile(p[:, :2], 2, axis=0), np.percentile(p[:, :2], 98, axis=0)
-    return (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))
-
-
 async def _warm_up() -> None:
     """Import what the first merge's hand-off needs (open3d reads the cloud: ~0.6 s, holding the GIL)
     while the UAVs connect and take off, not on the first decision's latency path (0.8–1.0 s measured)."""
@@ -579,9 +594,3 @@ def _root_error(e: BaseException) -> BaseException:
 async def _quiet(aw: Any) -> None:
     with contextlib.suppress(Exception):
         await asyncio.wait_for(aw, 5.0)
-
-
-def _array(positions: list[tuple[float, float, float]]) -> Any:
-    import numpy as np
-
-    return np.asarray(positions, dtype=float).reshape(-1, 3)

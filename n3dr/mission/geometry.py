@@ -117,3 +117,18 @@ def next_capture_position(position_m: tuple[float, float, float], earlier_m: tup
         arc = math.ceil(arc / step - 1e-9) * step
     a = a1 + math.copysign(arc / rho, d)
     return (cx + rho * math.cos(a), cy + rho * math.sin(a), position_m[2])
+
+
+def cloud_extent_xy(points_m: np.ndarray, center_m: tuple[float, float, float], r_m: float) -> tuple[tuple[float, float], tuple[float, float]] | None:
+    """x/y extent (2nd–98th percentile) of the cloud's points within ``r_m`` of the orbit centre (the dashboard's map)."""
+    p = np.asarray(points_m, float).reshape(-1, 3)
+    p = p[np.linalg.norm(p - np.asarray(center_m), axis=1) < r_m]
+    if len(p) < 10:
+        return None
+    lo, hi = np.percentile(p[:, :2], 2, axis=0), np.percentile(p[:, :2], 98, axis=0)
+    return (float(lo[0]), float(lo[1])), (float(hi[0]), float(hi[1]))
+
+
+def as_points(positions: list[tuple[float, float, float]]) -> np.ndarray:
+    """(N, 3) float array of positions (N may be 0)."""
+    return np.asarray(positions, dtype=float).reshape(-1, 3)

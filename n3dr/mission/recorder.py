@@ -70,8 +70,15 @@ class FrameRecorder:
                  section_of: Callable[[tuple[float, float, float]], int],
                  on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0,
                  center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25,
-                 covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False) -> None:
+                 covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
+                 on_run_end: Callable[[int], None] | None = None) -> None:
         self.session = session
+        self.on_run_end = on_run_end
+        """Called with the UAV when its first scan frame after a stored one is skipped as
+        ``covered_region`` or ``revisit``: no new image is coming from it for now, so its images can
+        merge at once instead of after ``sfm.idle_merge_s`` (measured: an idle merge 5.1 s after its
+        last image was a mission's worst loop latency)."""
+        self._run_open = [False] * n_uavs
         self.novel_only = novel_only
         """Dynamic policies: a scan frame closer than ``radius·spacing`` (3D) to any stored image is
         skipped (``revisit``): a slow orbit's way back over its arc adds no new viewpoint. Lifted
@@ -150,6 +157,14 @@ class FrameRecorder:
     def _skip(self, uav: int, reason: str) -> None:
         self.counts[uav].skipped[reason] += 1
 
+    def _skip_run(self, uav: int, reason: str) -> None:
+        """A skip that ends the UAV's run of new images (:attr:`on_run_end`)."""
+        self._skip(uav, reason)
+        if self._run_open[uav]:
+            self._run_open[uav] = False
+            if self.on_run_end is not None:
+                self.on_run_end(uav)
+
     async def consume(self, uav: int, pilot: Pilot, history: PoseHistory) -> None:
         q = self.queues[uav]
         while True:
@@ -172,12 +187,12 @@ class FrameRecorder:
             return self._skip(uav, "no_pose")
         pos, roll, pitch, yaw = att
         if not forced and self.covered is not None and pilot.state == PilotState.SCAN and self.covered(pos):
-            return self._skip(uav, "covered_region")
+            return self._skip_run(uav, "covered_region")
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
             return self._skip(uav, "spacing")
         if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
                 and revisits(self._stored_m, pos, self.radius_m, self.spacing_rad):
-            return self._skip(uav, "revisit")
+            return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()
             if forced:
@@ -209,6 +224,7 @@ class FrameRecorder:
         c.last_stored_mono = time.monotonic()
         self._last[uav] = (pos, yaw)
         self._stored_m.append(tuple(float(v) for v in pos))
+        self._run_open[uav] = not forced
         if forced:
             req[2].set_result(True)  # type: ignore[index]
         if self.reserved >= self.image_budget:

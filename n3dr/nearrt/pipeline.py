@@ -250,18 +250,20 @@ class SfmPipeline:
         if not self._closed and self.trigger.on_section(uav, section) == "section":
             self._schedule_merge("section", t_mono)
 
-    def note_last_image(self, uav: int, t_mono: float | None = None, *, min_images: int | None = None) -> None:
+    def note_last_image(self, uav: int, t_mono: float | None = None, *, min_images: int | None = None,
+                        trigger: str = "last_image") -> None:
         """The frame of ``uav`` submitted last is the last of its section (the recorder knows at store
         time that its next capture lies beyond the section boundary, #10): merge now (trigger
         ``last_image``) instead of when :meth:`note_section` later sees the crossing, if at least
         ``min_images`` (default ``sfm.min_merge_images``) are pending — ``sfm.min_merge_images``
         while an earlier merge is still queued or running (a merge then would only wait behind it,
         and each merge costs the owner time: the images join the next one). ``t_mono``: the
-        trigger's time (default now)."""
+        trigger's time (default now); ``trigger``: the merge's trigger name (``run_end``: the UAV's
+        run of new images ended, :class:`~n3dr.mission.recorder.FrameRecorder`)."""
         if self._merges_in_flight > 0:
             min_images = None
         if not self._closed and self.trigger.on_last_image(uav, min_images) == "section":
-            self._schedule_merge("last_image", t_mono)
+            self._schedule_merge(trigger, t_mono)
 
     async def next_merge(self, timeout_s: float | None = None) -> MergeOutcome:
         """Wait for the next merge (in order)."""
