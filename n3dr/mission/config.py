@@ -13,8 +13,8 @@ class FlightConfig(Section):
     """How ``n3dr fly`` flies, captures and watches the drones (the policy lives in ``planning``)."""
 
     capture_spacing_deg: float = Field(
-        6.0, gt=0.1, le=90.0,
-        description="Dynamic policies: an image is stored when its UAV moved at least this orbit arc (radius x angle) or turned this much since its last stored image.",
+        16.0, gt=0.1, le=90.0,
+        description="Dynamic policies: an image is stored when its UAV moved at least this orbit arc (radius x angle) or turned this much since its last stored image (about 20 degrees apart with the lab's 5 fps frames at 0.3 m/s; the planner's arc rule, planning.view_max_gap_deg / view_max_ring_gap_deg, asks for no larger holes).",
     )
     capture_in_covered_regions: bool = Field(
         False,

@@ -66,8 +66,8 @@ def moved_enough(last: tuple[tuple[float, float, float], float] | None, now: tup
 
 def revisits(stored_m: list[tuple[float, float, float]], position_m: tuple[float, float, float], radius_m: float,
              spacing_rad: float) -> bool:
-    """Novel-view rule: true when an image was already stored (any UAV) closer than the capture arc
-    ``radius·spacing`` (3D distance) to ``position_m``; UAVs Δz apart keep their own rings when Δz exceeds it."""
+    """Novel-view rule: true when an image of ``stored_m`` (the recorder passes the UAV's own) lies
+    closer than the capture arc ``radius·spacing`` (3D distance) to ``position_m``."""
     return any(math.dist(p, position_m) < radius_m * spacing_rad for p in stored_m)
 
 

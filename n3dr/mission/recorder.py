@@ -80,11 +80,14 @@ class FrameRecorder:
         last image was a mission's worst loop latency)."""
         self._run_open = [False] * n_uavs
         self.novel_only = novel_only
-        """Dynamic policies: a scan frame closer than ``radius·spacing`` (3D) to any stored image is
-        skipped (``revisit``): a slow orbit's way back over its arc adds no new viewpoint. Lifted
+        """Dynamic policies: a scan frame closer than ``radius·spacing`` (3D) to an image its UAV
+        already stored is skipped (``revisit``): a slow orbit's way back over its arc adds no new
+        viewpoint. Only the UAV's own images count: the other UAV flies another altitude (ring),
+        whose views the planner's arc rule asks for as well. Lifted
         while no UAV stored an image for ``STALL_S`` (the live SfM merges on new images: without
         them no new plan would come)."""
-        self._stored_m: list[tuple[float, float, float]] = []
+        self._stored_m: list[list[tuple[float, float, float]]] = [[] for _ in range(n_uavs)]
+        """Where each UAV's images were stored (the novel-view rule compares a UAV with its own ring)."""
         self.covered = covered
         """Dynamic policies: ``covered(position)`` is true where the latest coverage decision has the
         region covered; scan frames there are skipped (``covered_region``)."""
@@ -191,7 +194,7 @@ class FrameRecorder:
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
             return self._skip(uav, "spacing")
         if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
-                and revisits(self._stored_m, pos, self.radius_m, self.spacing_rad):
+                and revisits(self._stored_m[uav], pos, self.radius_m, self.spacing_rad):
             return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()
@@ -223,7 +226,7 @@ class FrameRecorder:
         c.stored += 1
         c.last_stored_mono = time.monotonic()
         self._last[uav] = (pos, yaw)
-        self._stored_m.append(tuple(float(v) for v in pos))
+        self._stored_m[uav].append(tuple(float(v) for v in pos))
         self._run_open[uav] = not forced
         if forced:
             req[2].set_result(True)  # type: ignore[index]

@@ -52,11 +52,11 @@ class PlanningConfig(Section):
     view_own_cameras: int = Field(3, ge=0, description="View rule: how many of them must lie in the sample's own region (its azimuth sector), so oblique views from neighbouring regions alone do not cover it.")
     view_max_incidence_deg: float = Field(55.0, gt=0.0, le=90.0, description="View rule: largest angle between a hull sample's normal and the ray to a camera that counts as having seen it (also: which hull samples a region's arc can see at all).")
     view_max_gap_deg: float = Field(
-        20.0, ge=0.0, le=90.0,
+        24.0, ge=0.0, le=90.0,
         description="View rule: a region is photographed only when no gap between neighbouring capture azimuths (about C_obj) on its arc exceeds this, degrees (even arc sampling, planning/view_coverage.py); the UAV is sent to the largest hole; 0 turns it off.",
     )
     view_max_ring_gap_deg: float = Field(
-        30.0, ge=0.0, le=180.0,
+        32.0, ge=0.0, le=180.0,
         description="View rule with two or more UAVs: the same for each UAV altitude's (ring's) own captures, so every region is seen from every altitude; the UAV of the ring with the hole is sent there; 0 turns it off.",
     )
     view_min_spread_deg: float = Field(10.0, ge=0.0, le=90.0, description="View rule: smallest spread of a seen sample's viewing rays (a well-conditioned triangulation; the evaluation's geometric coverage asks 5).")

@@ -167,7 +167,7 @@ def test_a_region_with_a_hole_in_its_arc_is_not_photographed_and_the_uav_is_sent
     no_arc = decide(inp, states, make_settings(**GEOM, planning__view_max_gap_deg=0.0))
     assert no_arc.regions[0].seen >= 0.95 and no_arc.regions[0].arc is None
     s = make_settings(**GEOM)
-    gap = s.view_max_gap_deg  # the default, 14 degrees
+    gap = s.view_max_gap_deg  # the default, 24 degrees
     d = decide(inp, states, s)
     arc = [r.arc for r in d.regions]
     assert arc[0] == pytest.approx(1 - (40 - gap) / 90, abs=0.02) and min(arc[1:]) == 1.0, arc
@@ -188,7 +188,7 @@ def test_with_two_uavs_each_altitude_samples_every_region_and_the_uav_of_the_rin
     relief are seen from one altitude each, so region 2 is not photographed until UAV 1's ring has
     no gap above view_max_ring_gap_deg there, and the plan sends UAV 1 (not UAV 0) to region 2."""
     s = make_settings(**GEOM)
-    assert (s.view_max_gap_deg, s.view_max_ring_gap_deg) == (20.0, 30.0)
+    assert (s.view_max_gap_deg, s.view_max_ring_gap_deg) == (24.0, 32.0)
     low = _cams(np.deg2rad(1.0), np.deg2rad(359.0), 60, 0.3)
     high = np.concatenate([_cams(np.deg2rad(3.0), np.deg2rad(177.0), 15, 0.4), _cams(np.deg2rad(273.0), np.deg2rad(357.0), 8, 0.4)])
     cams = np.concatenate([low, high])
