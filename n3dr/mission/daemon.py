@@ -365,7 +365,7 @@ class MissionDaemon:
         if self._submitting or not self._stored.empty() or self.sfm is None:
             return
         for uav in sorted(self._run_ended):
-            self.sfm.note_last_image(uav, min_images=self._last_image_min, trigger="run_end")
+            self.sfm.note_last_image(uav, min_images=1, trigger="run_end")  # nothing more is coming from it
         self._run_ended.clear()
 
     async def _merges(self) -> None:
