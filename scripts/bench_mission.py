@@ -266,7 +266,10 @@ def main() -> int:
             goals.append({"scene": r["scene"], "seed": r["seed"], "budget": r["budget"], "policy": r["policy"], "tree": r.get("tree"),
                           "coverage_vs_static": round(r["geometric_coverage"] / base["geometric_coverage"], 3),
                           "images_vs_static": round((r.get("images") or 0) / base["images"], 3),
-                          "goal_met": r["geometric_coverage"] >= base["geometric_coverage"] and (r.get("images") or 0) <= 0.7 * base["images"]})
+                          "goal_met": r["geometric_coverage"] >= base["geometric_coverage"] and (r.get("images") or 0) <= 0.7 * base["images"],
+                          # the "reaches static's coverage" read as within 2 % of it
+                          "goal_met_within_2pct": r["geometric_coverage"] >= 0.98 * base["geometric_coverage"]
+                          and (r.get("images") or 0) <= 0.7 * base["images"]})
     lat95 = [r["loop_latency_p95_s"] for r in rows if r.get("loop_latency_p95_s") is not None]
     out = {"command": " ".join(sys.argv), "rows": rows, "ingest": ingest, "goals_dynamic_vs_static": goals,
            "loop_latency_pooled": pooled_latency(rows),
