@@ -198,26 +198,30 @@ def ring_of(capture_centers_m: np.ndarray, ring_altitudes_m: list[float], iterat
 
 def arc_hold_azimuths(groups: list[tuple[np.ndarray, float]], centroid_m: np.ndarray, geom: OrbitGeometry,
                       step_deg: float = 0.25) -> np.ndarray:
-    """(R,) where a UAV sent to each region holds and slow-orbits: the point of the region's arc
-    farthest beyond half its allowed gap from the captures, over every ``(capture centres (C, 3),
-    max gap deg)`` of ``groups`` (the middle of the largest hole); NaN where no group has a hole
-    there (the region's centre is used), the centre where a group has no capture at all."""
+    """(R,) where a UAV sent to each region holds and slow-orbits, over every ``(capture centres
+    (C, 3), max gap deg)`` of ``groups``: in a region mostly sampled (a_k ≥ 0.5 for that group), the
+    point of its arc farthest beyond half the allowed gap from the captures (the middle of its
+    largest hole); in a region mostly unsampled, its centre (as without the arc rule: it is flown
+    from the middle; a thin start, e.g. 8 images, keeps its overlap); NaN where no group has a
+    hole there (the centre is used as well)."""
     centres = np.asarray(geom.region_center_azimuth(np.arange(geom.regions)), dtype=float)
     out = np.full(geom.regions, np.nan)
     for k in range(geom.regions):
         arc = _region_arc(geom, k, step_deg)
         excess = np.full(len(arc), -np.inf)
+        empty = False
         for cams, gap in groups:
             cams = np.asarray(cams, dtype=float).reshape(-1, 3)
             cams = cams[np.isfinite(cams).all(axis=1)]
             if gap <= 0:
                 continue
-            if not len(cams):
-                excess[:] = np.inf
-                break
-            excess = np.maximum(excess, _arc_distance_deg(arc, azimuths(cams, centroid_m)) - 0.5 * gap)
-        if np.isinf(excess).all() and excess[0] > 0:
-            out[k] = centres[k]
-        elif excess.max() > 1e-9:
+            e = _arc_distance_deg(arc, azimuths(cams, centroid_m) if len(cams) else np.zeros(0)) - 0.5 * gap
+            if np.mean(e <= 1e-9) < 0.5:  # most of the arc unsampled by this group: fly it from the middle
+                empty = True
+            else:
+                excess = np.maximum(excess, e)
+        if excess.max() > 1e-9:
             out[k] = arc[int(np.argmax(excess))]
+        elif empty:
+            out[k] = centres[k]
     return out

@@ -147,7 +147,8 @@ def test_arc_coverage_is_the_arc_within_half_the_largest_gap_of_a_capture() -> N
     assert a[0] == pytest.approx(1 - 28 / 90, abs=0.01) and a[2] == 0.0
     hold = np.degrees(arc_hold_azimuths([(holed, 12.0)], c, g))
     assert hold[0] == pytest.approx(50.0, abs=0.3)  # the middle of the hole
-    assert hold[2] == pytest.approx(225.0, abs=0.3)  # no capture near: the point farthest from them
+    assert hold[2] == pytest.approx(225.0, abs=0.3)  # no capture reaches region 2: its centre
+    assert hold[1] == pytest.approx(135.0, abs=0.3)  # region 1: the capture at 90 deg reaches 6 of its 90: the centre
     assert np.isnan(arc_hold_azimuths([(even, 12.0)], c, g)).all()  # no hole anywhere: the centres
     # a capture just beyond the region's edge covers that edge; none at all: 0; the rule off: 1
     edge = at(np.array([-5.0, 5.0, 15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0, 85.0, 95.0]))
