@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 from collections.abc import Callable
 from pathlib import Path
 
@@ -72,7 +73,10 @@ class CoverageManager:
         self._pending.put_nowait(inp)
 
     async def decide_now(self, inp: CoverageInput) -> CoverageDecision:
-        """Plan on ``inp`` with the current UAV states (in a thread, under the timeout)."""
+        """Plan on ``inp`` with the current UAV states (in a thread, under the timeout).
+
+        A UAV removed while the plan was being made (lost, crashed, landed) gets no plan in the
+        returned decision."""
         if not self._states:
             raise PlanningError("the coverage manager has no UAV state yet", hint="call update_uav() for every flying UAV first")
         states = list(self._states.values())
@@ -83,6 +87,9 @@ class CoverageManager:
             )
         except (TimeoutError, asyncio.TimeoutError):
             raise PlanningError(f"planning took longer than {self._timeout_s} s") from None
+        gone = sorted({p.uav for p in decision.plans} - set(self._states))
+        if gone:  # lost, crashed or landed while the plan was being made: their plans go nowhere
+            decision = dataclasses.replace(decision, plans=tuple(p for p in decision.plans if p.uav in self._states))
         if not decision.terminate:
             self.static_steps_done += 1
         self.last = decision

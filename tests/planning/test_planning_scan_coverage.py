@@ -128,6 +128,31 @@ async def test_a_lost_uav_leaves_its_regions_to_the_remaining_one(make_settings,
     assert [p.uav for p in d1.plans] == [0] and d1.plans[0].region in (1, 2, 3)
 
 
+async def test_a_uav_removed_while_planning_gets_no_plan(make_settings, surface, monkeypatch):
+    """A UAV that crashes while a decision is being computed (in its thread) gets no plan in it:
+    the mission journals only plans that can be flown (tests/mission/test_mission_faults.py)."""
+    import n3dr.planning.adapter as A
+
+    s = make_settings(**GEOM)
+    mgr = CoverageManager(s, timeout_s=30.0)
+    for st in opposing_starts(s.geom, 2):
+        mgr.update_uav(st)
+    cams = _cams(0.0, np.pi / 2, 20)
+    inp = CoverageInput(_sfm(surface, cams, 7), camera_centers_m=cams)
+    real = A.decide
+
+    def crash_meanwhile(*a, **k):
+        d = real(*a, **k)
+        mgr.remove_uav(1)  # the daemon marks UAV 1 crashed while this thread plans
+        return d
+
+    monkeypatch.setattr(A, "decide", crash_meanwhile)
+    d = await mgr.decide_now(inp)
+    assert [p.uav for p in d.plans] == [0] and mgr.last is d
+    monkeypatch.setattr(A, "decide", real)
+    assert [p.uav for p in (await mgr.decide_now(inp)).plans] == [0]
+
+
 def test_sparse_object_clouds_stay_one_object(surface):
     from n3dr.planning.cluster import adaptive_eps_m, object_clusters_mask
 
