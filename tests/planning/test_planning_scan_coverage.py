@@ -114,13 +114,18 @@ def test_scores_fall_back_to_the_arc_rule_without_cameras(make_settings, surface
     assert st2["camera_visibility"] == 1 and S_cam[0] > 0 and list(S_cam[1:]) == [0, 0, 0]
 
 
-async def test_a_lost_uav_leaves_its_regions_to_the_remaining_one(make_settings, surface):
+def _two_uav_manager(make_settings, surface):
+    """A CoverageManager with two UAVs at opposing starts and a cloud seen from one quarter."""
     s = make_settings(**GEOM)
     mgr = CoverageManager(s, timeout_s=30.0)
     for st in opposing_starts(s.geom, 2):
         mgr.update_uav(st)
     cams = _cams(0.0, np.pi / 2, 20)
-    inp = CoverageInput(_sfm(surface, cams, 7), camera_centers_m=cams)
+    return mgr, CoverageInput(_sfm(surface, cams, 7), camera_centers_m=cams)
+
+
+async def test_a_lost_uav_leaves_its_regions_to_the_remaining_one(make_settings, surface):
+    mgr, inp = _two_uav_manager(make_settings, surface)
     d2 = await mgr.decide_now(inp)
     assert len(d2.plans) == 2
     assert mgr.remove_uav(1) and not mgr.remove_uav(1)
@@ -133,12 +138,7 @@ async def test_a_uav_removed_while_planning_gets_no_plan(make_settings, surface,
     the mission journals only plans that can be flown (tests/mission/test_mission_faults.py)."""
     import n3dr.planning.adapter as A
 
-    s = make_settings(**GEOM)
-    mgr = CoverageManager(s, timeout_s=30.0)
-    for st in opposing_starts(s.geom, 2):
-        mgr.update_uav(st)
-    cams = _cams(0.0, np.pi / 2, 20)
-    inp = CoverageInput(_sfm(surface, cams, 7), camera_centers_m=cams)
+    mgr, inp = _two_uav_manager(make_settings, surface)
     real = A.decide
 
     def crash_meanwhile(*a, **k):
