@@ -17,8 +17,9 @@ source) it was asked for:
 3. **Poses** for the non-RT phase — the fusion package's :func:`n3dr.fusion.fuse.fuse_frames`
    on the chosen images and the cell's near-RT reconstruction (:func:`cell_poses`): ``sfm`` the
    registered images' SfM poses after the fusion's Sim3, ``fused`` a pose for every image.
-4. **Non-RT** — :func:`reconstruct_nonrt`: the dense reconstruction from the chosen images and
-   poses (see its docstring for the stand-in in use).
+4. **Non-RT** — :mod:`n3dr.evaluate.nonrt`: the reconstruction from the chosen images and
+   poses — our NeRF (``nonrt = "nerf"``, ``nerf_minutes`` of training) or the triangulation
+   stand-in (``"triangulation"``, the default: a NeRF per cell is minutes of CPU).
 5. **Scores** — :func:`_metrics_row`: the cloud cropped to the object's box plus a coarse
    margin (the positioning bias shifts the whole world-frame cloud), aligned to the true object
    surface, cropped to the box plus ``crop_margin_m``, then
@@ -79,6 +80,10 @@ class CellSettings:
     nonrt_max_reproj_px: float = 2.0
     nonrt_min_angle_deg: float = 3.0
     nonrt_voxel_m: float = 0.003
+    nonrt: str = "triangulation"
+    """The non-RT reconstruction: ``nerf`` or ``triangulation`` (:mod:`n3dr.evaluate.nonrt`)."""
+    nerf_minutes: float = 3.0
+    """``nonrt = "nerf"``: training minutes per (cell, pose source)."""
 
 
 @dataclass
@@ -346,26 +351,6 @@ def cell_poses(pool: Pool, images: list[PoolImage], rec: Any, source: str) -> tu
     return {key_of[f]: T for f, T in fp.poses().items()}, note
 
 
-def reconstruct_nonrt(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray], matches: dict,
-                      kp_cache: dict, settings: CellSettings) -> np.ndarray:
-    """The non-RT reconstruction's point cloud (N, 3), world frame.
-
-    **Stand-in** for the NeRF (``n3dr reconstruct``: minutes of training per cell on a CPU, beyond
-    an experiment grid's budget): every verified pool match among the chosen images triangulated
-    with the given poses (no tracks, no BA: pose errors show directly), filtered by reprojection
-    error and triangulation angle, merged on a ``nonrt_voxel_m`` grid. Swap for the NeRF export
-    ``point_cloud.ply`` here.
-    """
-    import open3d as o3d
-
-    pts = triangulate_pairs(images, poses, pool, matches, kp_cache, max_reproj_px=settings.nonrt_max_reproj_px,
-                            min_angle_deg=settings.nonrt_min_angle_deg)
-    if len(pts) == 0:
-        return pts
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).voxel_down_sample(settings.nonrt_voxel_m)
-    return np.asarray(pc.points)
-
-
 def _crop(points: np.ndarray, box: tuple[np.ndarray, np.ndarray], margin: float) -> np.ndarray:
     lo, hi = box[0] - margin, box[1] + margin
     return points[np.all((points >= lo) & (points <= hi), axis=1)] if len(points) else points
@@ -414,7 +399,10 @@ def run_cell(pool: Pool, spec: CellSpec, settings: CellSettings, work_dir: Path)
     import open3d as o3d
 
     from n3dr.evaluate.config import EvaluationConfig
+    from n3dr.evaluate.nonrt import NONRT_METHODS, nerf_cloud, triangulation_cloud
 
+    if settings.nonrt not in NONRT_METHODS:
+        raise ValueError(f"cells.nonrt must be one of {NONRT_METHODS}, got {settings.nonrt!r}")
     t0 = time.perf_counter()
     ev_cfg = EvaluationConfig(**{"registration": "none", **settings.evaluation})
     matches = pool.load_matches()
@@ -438,7 +426,13 @@ def run_cell(pool: Pool, spec: CellSpec, settings: CellSettings, work_dir: Path)
             n_posed = n_reg
         else:
             poses, note = cell_poses(pool, images, rec, source)
-            cloud = reconstruct_nonrt(pool, images, poses, matches, kp_cache, settings)
+            if settings.nonrt == "nerf" and len(poses) >= 2:
+                cloud, nerf_note = nerf_cloud(pool, images, poses, settings, Path(work_dir) / spec.id, source)
+                note.update(nerf_note)
+            elif settings.nonrt == "nerf":
+                cloud = np.zeros((0, 3))
+            else:
+                cloud = triangulation_cloud(pool, images, poses, matches, kp_cache, settings)
             n_posed = len(poses)
         rows.append({**base, "phase": phase, "poses": source, "posed": n_posed, **note,
                      **_metrics_row(cloud, ref, ev_cfg, pool.object_box_m, settings)})

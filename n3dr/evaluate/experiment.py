@@ -95,6 +95,9 @@ class CellSection(_M):
     coarse_margin_m: float = Field(
         0.15, ge=0.0, description="World-frame clouds are first cropped to the object box plus this margin (room for the positioning bias, Loco up to ~0.1 m), then aligned.")
     reference_points: int = Field(30_000, ge=1000, description="Reference surface points (seeded subsample of truth/object.ply).")
+    nonrt: Literal["triangulation", "nerf"] = Field(
+        "triangulation", description="The non-RT reconstruction: nerf (our NeRF, the cpu preset, as n3dr reconstruct: minutes per cell) or triangulation (every verified match triangulated with the cell's poses; seconds).")
+    nerf_minutes: float = Field(3.0, gt=0.0, le=60.0, description="nonrt = nerf: training minutes per cell and pose source (one core per cell).")
 
 
 class ExperimentSpec(_M):
@@ -185,7 +188,8 @@ def _cell_settings(spec: ExperimentSpec):
     c = spec.cells
     return CellSettings(combos=tuple(tuple(x) for x in c.combos), seed_fraction=c.seed_fraction, seed_images=c.seed_images,
                         step_images=c.step_images,
-                        crop_margin_m=c.crop_margin_m, coarse_margin_m=c.coarse_margin_m, reference_points=c.reference_points, evaluation=dict(spec.evaluation))
+                        crop_margin_m=c.crop_margin_m, coarse_margin_m=c.coarse_margin_m, reference_points=c.reference_points,
+                        nonrt=c.nonrt, nerf_minutes=c.nerf_minutes, evaluation=dict(spec.evaluation))
 
 
 def _settings_hash(spec: ExperimentSpec) -> str:

@@ -203,3 +203,24 @@ def test_seed_option_runs_the_grid_on_another_lab_sample(monkeypatch, tmp_path) 
     (s3, out3, h3), (s0, out0, h0) = seen
     assert (s3, out3) == (3, Path("experiments") / "paper-seed3")
     assert (s0, out0) == (0, tmp_path / "o") and h3 != h0
+
+
+@pytest.mark.slow
+def test_nerf_non_rt_cell_scores_the_nerf_cloud(quick_run, tmp_path) -> None:
+    """``cells.nonrt = "nerf"`` (paper-nerf.toml): the non-RT row of a cell is our NeRF's exported
+    cloud, trained half a minute on one core on the quick pool's 16 static images (shared with
+    the quick grid through ``--pools``). On this machine that gave 237 steps and 1 238 points with
+    accuracy 0.83 at 2 cm after the cell's alignment; a NeRF that learnt nothing (fog, or an
+    empty export) scores below 0.3, so 0.5 separates the two."""
+    out, _, _ = quick_run
+    nerf_toml = PAPER.parent / "paper-nerf.toml"
+    dst = tmp_path / "nerf"
+    assert main(["experiment", str(nerf_toml), "--quick", "--out", str(dst), "--pools", str(out / "pools"), "--workers", "1"]) == 0
+    assert not (dst / "pools").exists()  # the quick grid's pool was reused, not rendered again
+    rows = {r["phase"]: r for r in csv.DictReader((dst / "results.csv").open())}
+    assert set(rows) == {"near-rt", "non-rt"}
+    nerf = rows["non-rt"]
+    assert nerf["status"] == "ok" and int(nerf["nerf_steps"]) > 50, nerf
+    assert int(nerf["posed"]) == int(nerf["images"]) == 16
+    assert int(nerf["points"]) >= 200 and float(nerf["accuracy_0.02"]) >= 0.5, nerf
+    assert rows["near-rt"]["nerf_steps"] == ""  # the near-RT row is the SfM cloud, no NeRF
