@@ -313,9 +313,11 @@ def pool_frames(pool: Pool, images: list[PoolImage]) -> tuple[list[Any], list[st
     return chosen, [image_key(session, r.file) for r in chosen]
 
 
-def cell_poses(pool: Pool, images: list[PoolImage], rec: Any, source: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+def cell_poses(pool: Pool, images: list[PoolImage], rec: Any, source: str
+               ) -> tuple[dict[str, np.ndarray], dict[str, Any], np.ndarray | None]:
     """Camera poses (OpenCV ``T_world_cam``, by image key) of the chosen images for the non-RT phase,
-    and what the fusion did (``fusion_*`` columns of the row).
+    what the fusion did (``fusion_*`` columns of the row), and the aligned sparse cloud (N, 3)
+    (None without an alignment).
 
     The fusion package's own code (:func:`n3dr.fusion.fuse.fuse_frames`) on the chosen images'
     frame records and the cell's near-RT reconstruction ``rec``, with the default
@@ -342,13 +344,13 @@ def cell_poses(pool: Pool, images: list[PoolImage], rec: Any, source: str) -> tu
     except FusionError as e:
         note["fusion_error"] = e.message
         if source == "sfm":
-            return {}, note
+            return {}, note, None
         fp = fuse_frames(recs, keys, None, mount0=mount0, pose_source=source)  # type: ignore[arg-type]
     n = fp.counts()
     note.update(fusion_alignment=fp.alignment, fusion_scale=float(fp.sim3.scale) if fp.alignment != "none" else float("nan"),
                 fusion_from_uav=n["uav"], fusion_outliers=n["outliers"])
     key_of = dict(zip((r.file for r in recs), keys, strict=True))
-    return {key_of[f]: T for f, T in fp.poses().items()}, note
+    return {key_of[f]: T for f, T in fp.poses().items()}, note, fp.sparse_points_m
 
 
 def _crop(points: np.ndarray, box: tuple[np.ndarray, np.ndarray], margin: float) -> np.ndarray:
@@ -425,9 +427,9 @@ def run_cell(pool: Pool, spec: CellSpec, settings: CellSettings, work_dir: Path)
             cloud = (np.array([p.xyz for p in rec.points3D.values()]) if rec is not None and rec.num_points3D() else np.zeros((0, 3)))
             n_posed = n_reg
         else:
-            poses, note = cell_poses(pool, images, rec, source)
+            poses, note, sparse = cell_poses(pool, images, rec, source)
             if settings.nonrt == "nerf" and len(poses) >= 2:
-                cloud, nerf_note = nerf_cloud(pool, images, poses, settings, Path(work_dir) / spec.id, source)
+                cloud, nerf_note = nerf_cloud(pool, images, poses, settings, Path(work_dir) / spec.id, source, sparse)
                 note.update(nerf_note)
             elif settings.nonrt == "nerf":
                 cloud = np.zeros((0, 3))

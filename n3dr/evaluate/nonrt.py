@@ -48,13 +48,14 @@ def triangulation_cloud(pool: Pool, images: list[PoolImage], poses: dict[str, np
 
 
 def write_cell_dataset(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray], out_dir: Path,
-                       pose_source: str = "fused") -> Path:
+                       pose_source: str = "fused", center_m: np.ndarray | None = None) -> Path:
     """``out_dir/transforms.json`` (interface 6 of docs/architecture.md) for the posed ``images``; returns ``out_dir``.
 
     Frames: every image of ``images`` that has a finite pose in ``poses`` (OpenCV ``T_world_cam``
     by image key), in capture order; images are referenced by absolute path. The ``"n3dr"`` block
-    holds the pool orbit's object box (centre, bounding-sphere radius, min/max corners) and
-    ``pose_source`` (not ``exact``: the NeRF refines the poses, as on a session).
+    holds the pool orbit's object box (centre — or ``center_m``, the box re-centred on the fused
+    cloud — bounding-sphere radius, min/max corners) and ``pose_source`` (not ``exact``: the NeRF
+    refines the poses, as on a session).
     """
     from n3dr.geometry import opencv_to_opengl
     from n3dr.session import atomic_write_json
@@ -63,7 +64,7 @@ def write_cell_dataset(pool: Pool, images: list[PoolImage], poses: dict[str, np.
     if box is None:
         raise InputError(f"{pool.root}: the pool's orbit has no object box (mission.object_size_m); the NeRF needs it")
     c, half = box
-    c = np.asarray(c, float)
+    c = np.asarray(c if center_m is None else center_m, float)
     half = np.asarray(half, float)
     cam = pool.camera
     frames = []
@@ -90,9 +91,16 @@ def write_cell_dataset(pool: Pool, images: list[PoolImage], poses: dict[str, np.
 
 
 def nerf_cloud(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray], settings: Any,
-               work_dir: Path, pose_source: str = "fused") -> tuple[np.ndarray, dict[str, Any]]:
+               work_dir: Path, pose_source: str = "fused", sparse_points_m: np.ndarray | None = None
+               ) -> tuple[np.ndarray, dict[str, Any]]:
     """Train the ``cpu``-preset NeRF for ``settings.nerf_minutes`` on the posed ``images``; its
-    exported cloud (N, 3), world frame, and a note (``nerf_steps``, ``nerf_s``) for the row.
+    exported cloud (N, 3), world frame, and a note (``nerf_steps``, ``nerf_s``,
+    ``nerf_box_offset_m``) for the row.
+
+    The object box is the orbit's, re-centred on ``sparse_points_m`` (the fused sparse cloud) by
+    :func:`n3dr.fusion.boxfit.fit_box_offset` as ``n3dr reconstruct`` does: under Loco the
+    fused frame carries the UAVs' positioning bias, and the box where the operator measured it
+    would crop the shifted object.
 
     The run's files stay in ``work_dir/nerf_<pose_source>`` (renders are not written: no held-out views, the
     cell scores the cloud against the true surface).
@@ -100,11 +108,19 @@ def nerf_cloud(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray]
     import open3d as o3d
     from rich.console import Console
 
+    from n3dr.fusion.boxfit import fit_box_offset
     from n3dr.nerf.config import NerfConfig
     from n3dr.nerf.pipeline import reconstruct
 
     t0 = time.perf_counter()
-    ds = write_cell_dataset(pool, images, poses, Path(work_dir) / f"nerf_dataset_{pose_source}", pose_source)
+    center = None
+    offset = 0.0
+    box = pool.orbit.object_box_m() if pool.orbit is not None else None
+    if box is not None and sparse_points_m is not None:
+        fit = fit_box_offset(sparse_points_m, box[0], box[1])
+        if fit.applied:
+            center, offset = np.asarray(box[0], float) + fit.offset_m, float(np.linalg.norm(fit.offset_m))
+    ds = write_cell_dataset(pool, images, poses, Path(work_dir) / f"nerf_dataset_{pose_source}", pose_source, center)
     run = Path(work_dir) / f"nerf_{pose_source}"
     if run.exists():
         shutil.rmtree(run)  # a redone cell trains afresh (no resume from an older protocol's checkpoint)
@@ -113,5 +129,6 @@ def nerf_cloud(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray]
     metrics = reconstruct(ds, cfg, run, console=quiet, lpips_net=None)
     ply = run / "point_cloud.ply"
     pts = np.asarray(o3d.io.read_point_cloud(str(ply)).points) if ply.exists() and os.path.getsize(ply) else np.zeros((0, 3))
-    note = {"nerf_steps": int(metrics.get("train", {}).get("steps", 0)), "nerf_s": float(time.perf_counter() - t0)}
+    note = {"nerf_steps": int(metrics.get("train", {}).get("steps", 0)), "nerf_s": float(time.perf_counter() - t0),
+            "nerf_box_offset_m": offset}
     return pts, note

@@ -26,7 +26,7 @@ LABELS = {"psnr": "PSNR (dB)", "ssim": "SSIM", "lpips": "LPIPS", "hausdorff_m": 
 def _columns(rows: list[dict]) -> list[str]:
     extra = sorted({k for r in rows for k in r if k.startswith(("accuracy_", "completeness_", "fscore_"))},
                    key=lambda k: (k.split("_")[0], float(k.split("_")[1])))
-    nerf = [k for k in ("nerf_steps", "nerf_s") if any(k in r for r in rows)]  # cells.nonrt = "nerf"
+    nerf = [k for k in ("nerf_steps", "nerf_s", "nerf_box_offset_m") if any(k in r for r in rows)]  # cells.nonrt = "nerf"
     return FIXED + nerf + extra + TAIL
 
 

@@ -242,11 +242,15 @@ def local_offset(t: float, uav: int, times: np.ndarray, uavs: np.ndarray, offset
 def object_box(session: Session, points_m: np.ndarray | None) -> tuple[np.ndarray, float, np.ndarray, str]:
     """(centre (3,), bounding-sphere radius, bbox (2, 3), source) of the object.
 
-    The mission's ``orbit.json`` box when the object was measured (``source`` config/cloud); an
+    The mission's ``orbit.json`` box when the object was measured (``source`` config/cloud),
+    re-centred on the aligned sparse cloud ``points_m`` when that fits it clearly better
+    (:func:`n3dr.fusion.boxfit.fit_box_offset`: with Loco the fused frame carries the UAVs' bias,
+    several centimetres, and the NeRF's crop to the measured box would cut the object); an
     unknown object (``fixed``) or a session without orbit.json takes the object's cluster in the
     aligned sparse cloud, bounded by the plan's sphere prior.
     """
     from n3dr.errors import InputError
+    from n3dr.fusion.boxfit import fit_box_offset
     from n3dr.planning.orbit import object_box_from_cloud, read_orbit_plan
 
     plan = None
@@ -259,7 +263,13 @@ def object_box(session: Session, points_m: np.ndarray | None) -> tuple[np.ndarra
     if plan is not None and plan.object_size_m is not None and plan.source != "fixed":
         c = np.asarray(plan.center_m, float)
         half = 0.5 * np.asarray(plan.object_size_m, float)
-        return c, float(np.linalg.norm(half)), np.stack([c - half, c + half]), f"orbit.json ({plan.source})"
+        src = f"orbit.json ({plan.source})"
+        if points_m is not None and len(points_m):
+            fit = fit_box_offset(points_m, c, half)  # the positioning bias shifts the fused frame
+            if fit.applied:
+                c = c + fit.offset_m
+                src += ", re-centred on the sparse cloud by (" + ", ".join(f"{100 * v:+.1f}" for v in fit.offset_m) + ") cm"
+        return c, float(np.linalg.norm(half)), np.stack([c - half, c + half]), src
     if points_m is not None and len(points_m) >= 20:
         oc = np.asarray(plan.center_m, float) if plan is not None else np.median(points_m, axis=0)
         search = 0.8 * plan.radius_m if plan is not None else 0.5

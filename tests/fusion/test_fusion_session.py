@@ -101,6 +101,28 @@ def test_missing_object_information_is_refused_by_name(optitrack_session, tmp_pa
     json.dumps(bbox.tolist())
 
 
+def test_the_measured_box_follows_a_biased_fused_frame(optitrack_session, tmp_path):
+    """Loco's bias moves the fused frame by centimetres: the orbit's measured box is re-centred on the
+    aligned sparse cloud (else the NeRF's crop cuts the object); an unbiased cloud keeps it."""
+    from n3dr.fusion.fuse import object_box
+    from n3dr.planning.orbit import read_orbit_plan
+
+    s = copy_session(optitrack_session, tmp_path / "bias", with_sfm=False)
+    c0, half = read_orbit_plan(s / "orbit.json").object_box_m()
+    rng = np.random.default_rng(3)
+    u = rng.uniform(-1, 1, (1200, 3)) * half
+    face = rng.integers(0, 4, 1200)  # the four side faces a level orbit sees
+    u[face < 2, 0] = np.where(face[face < 2] == 0, -1, 1) * half[0]
+    u[face >= 2, 1] = np.where(face[face >= 2] == 2, -1, 1) * half[1]
+    surface = c0 + u + rng.normal(0, 0.0015, u.shape)
+    bias = np.array([-0.055, 0.041, 0.021])  # the mean of two UAVs' Loco biases, docs/fusion.md
+    c, _, bbox, src = object_box(Session.open(s), surface + bias)
+    assert "re-centred" in src and np.abs(c - (c0 + bias)).max() < 0.003, (c, src)
+    np.testing.assert_allclose(bbox[1] - bbox[0], 2 * half)  # the operator's size is kept
+    c, _, _, src = object_box(Session.open(s), surface)
+    assert src == "orbit.json (config)" and np.array_equal(c, c0)
+
+
 def test_outliers_keep_the_track_that_did_not_jump(optitrack_session, tmp_path):
     """A positioning glitch keeps the SfM pose; an SfM mis-registration takes the UAV pose."""
     import pycolmap
