@@ -306,6 +306,7 @@ class MissionDaemon:
             if sec != last_section and pilot.state in CAPTURING and self.sfm is not None:
                 self.sfm.note_section(i, sec, s.t_mono)
             last_section = sec
+            self.recorder.watch_run(i, pilot.state, s.position_m, s.t_mono, hist)  # a run's end, seen coming
             if pilot.state == PilotState.SCAN and self.manager is not None:
                 self.manager.update_uav(UavState(i, s.position_m, s.yaw_rad))
             if pilot.airborne and pilot.state not in (PilotState.RETURN, PilotState.LAND) and s.vbat_v is not None:
@@ -516,7 +517,8 @@ class MissionDaemon:
                                 workers_s={k: round(v, 2) for k, v in self.sfm.timings.items()},
                                 frame_p50_s=round(fs[len(fs) // 2], 3) if fs else None,
                                 frame_p95_s=round(fs[min(len(fs) - 1, int(0.95 * len(fs)))], 3) if fs else None,
-                                frames=len(fs))
+                                frames=len(fs), frame_stages_s=self.sfm.stage_summary(),
+                                run_ends_predicted=self.recorder.run_ends_predicted)
             try:
                 await asyncio.wait_for(self.sfm.close(), 30.0)
             except Exception as e:  # noqa: BLE001 - a merge/registration still running: do not wait for it

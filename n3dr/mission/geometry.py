@@ -7,6 +7,7 @@ Moved here from the former ``n3dr/capture.py`` (the scripted static orbit is now
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -117,6 +118,27 @@ def next_capture_position(position_m: tuple[float, float, float], earlier_m: tup
         arc = math.ceil(arc / step - 1e-9) * step
     a = a1 + math.copysign(arc / rho, d)
     return (cx + rho * math.cos(a), cy + rho * math.sin(a), position_m[2])
+
+
+def run_ends(position_m: tuple[float, float, float], earlier_m: tuple[float, float, float] | None,
+             center_m: tuple[float, float, float], radius_m: float, spacing_rad: float, *,
+             stored_m: list[tuple[float, float, float]] | None = None,
+             covered: Callable[[tuple[float, float, float]], bool] | None = None,
+             earlier_s: float | None = None, frame_interval_s: float | None = None) -> bool:
+    """The dynamic capture rule's *run end*, predicted: true when the UAV's next capture, if it goes
+    on as it moved since ``earlier_m`` (:func:`next_capture_position`), would be skipped — it lands
+    in a ``covered`` region or :func:`revisits` one of ``stored_m`` (the UAV's own images) — or when
+    it hardly moves along the orbit (hovering, turning back): no new image is coming from it soon.
+    ``earlier_m`` None (no motion known yet): false."""
+    if earlier_m is None:
+        return False
+    nxt = next_capture_position(position_m, earlier_m, center_m, radius_m, spacing_rad, earlier_s=earlier_s,
+                                frame_interval_s=frame_interval_s)
+    if nxt is None:
+        return True
+    if covered is not None and covered(nxt):
+        return True
+    return stored_m is not None and revisits(stored_m, nxt, radius_m, spacing_rad)
 
 
 def cloud_extent_xy(points_m: np.ndarray, center_m: tuple[float, float, float], r_m: float) -> tuple[tuple[float, float], tuple[float, float]] | None:

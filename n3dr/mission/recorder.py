@@ -24,7 +24,7 @@ import numpy as np
 from n3dr.geometry import CameraIntrinsics, R_to_quat_xyzw, body_to_camera_mount, make_T, rpy_to_R
 from n3dr.link.aideck import CameraFrame, ImageStream
 from n3dr.link.hub import PoseHistory
-from n3dr.mission.geometry import moved_enough, next_capture_position, revisits
+from n3dr.mission.geometry import moved_enough, next_capture_position, revisits, run_ends
 from n3dr.mission.pilot import CAPTURING, Pilot, PilotState
 from n3dr.session import FramePose, Session
 
@@ -74,11 +74,18 @@ class FrameRecorder:
                  on_run_end: Callable[[int], None] | None = None) -> None:
         self.session = session
         self.on_run_end = on_run_end
-        """Called with the UAV when its first scan frame after a stored one is skipped as
-        ``covered_region`` or ``revisit``: no new image is coming from it for now, so its images can
-        merge at once instead of after ``sfm.idle_merge_s`` (measured: an idle merge 5.1 s after its
-        last image was a mission's worst loop latency)."""
+        """Called with the UAV when its run of new images ends: no new image is coming from it for
+        now, so its images can merge at once instead of after ``sfm.idle_merge_s`` (measured: an
+        idle merge 5.1 s after its last image was a mission's worst loop latency). The end is
+        *predicted* (:func:`~n3dr.mission.geometry.run_ends`: the UAV's next capture, if it goes on as
+        it moves, would be skipped as ``covered_region`` or ``revisit``, or it hardly moves along the
+        orbit) when an image is stored and, from the pose feed, by :meth:`watch_run`; the first
+        ``covered_region``/``revisit`` skip after a stored image is the fallback (session 21: seen
+        there only, 1.6–2.6 s after the run's last image)."""
         self._run_open = [False] * n_uavs
+        self._run_checked_mono = [0.0] * n_uavs
+        self.run_ends_predicted = 0
+        """Run ends found by the prediction (at store time or from the pose feed), not by a skip."""
         self.novel_only = novel_only
         """Dynamic policies: a scan frame closer than ``radius·spacing`` (3D) to an image its UAV
         already stored is skipped (``revisit``): a slow orbit's way back over its arc adds no new
@@ -163,10 +170,40 @@ class FrameRecorder:
     def _skip_run(self, uav: int, reason: str) -> None:
         """A skip that ends the UAV's run of new images (:attr:`on_run_end`)."""
         self._skip(uav, reason)
+        self._end_run(uav)
+
+    def _end_run(self, uav: int, predicted: bool = False) -> None:
         if self._run_open[uav]:
             self._run_open[uav] = False
+            self.run_ends_predicted += predicted
             if self.on_run_end is not None:
                 self.on_run_end(uav)
+
+    @property
+    def dynamic(self) -> bool:
+        """The dynamic skips (covered region, revisit) are on: a UAV's run of new images can end."""
+        return self.covered is not None or self.novel_only
+
+    def _run_ends(self, uav: int, pos: tuple[float, float, float], t_mono: float, history: PoseHistory) -> bool:
+        """:func:`~n3dr.mission.geometry.run_ends` for ``uav`` at ``pos`` (its motion over ``motion_window_s``)."""
+        if self.center_m is None:
+            return False
+        earlier = history.at(t_mono - self.motion_window_s)
+        stored = self._stored_m[uav][:-1]  # the last image is the one the next capture is spaced from
+        return run_ends(pos, None if earlier is None else earlier[0], self.center_m, self.radius_m, self.spacing_rad,
+                        stored_m=stored if self.novel_only and not self.stalled() else None, covered=self.covered,
+                        earlier_s=self.motion_window_s, frame_interval_s=self.counts[uav].frame_interval_s)
+
+    def watch_run(self, uav: int, state: PilotState, pos: tuple[float, float, float], t_mono: float,
+                  history: PoseHistory, period_s: float = 0.05) -> None:
+        """From the pose feed (every ``period_s`` at most): end ``uav``'s open run of new images when
+        its next capture, as it moves now, would be skipped (it turned back over its images, or
+        heads into a covered region), instead of at the skip itself."""
+        if not self._run_open[uav] or state != PilotState.SCAN or not self.dynamic or t_mono < self._run_checked_mono[uav]:
+            return
+        self._run_checked_mono[uav] = t_mono + period_s
+        if self._run_ends(uav, pos, t_mono, history):
+            self._end_run(uav, predicted=True)
 
     async def consume(self, uav: int, pilot: Pilot, history: PoseHistory) -> None:
         q = self.queues[uav]
@@ -235,6 +272,9 @@ class FrameRecorder:
         T = make_T(R, np.asarray(pos, float)) @ self.T_body_cam
         self.on_stored(StoredFrame(uav, rec.file, str(self.session.resolve(rec.file)), section, self.camera,
                                    tuple(float(v) for v in pos), T, frame.t_header_mono, self.source, last))  # type: ignore[arg-type]
+        if self._run_open[uav] and pilot.state == PilotState.SCAN and self.dynamic \
+                and self._run_ends(uav, pos, t_exposure_mono, history):
+            self._end_run(uav, predicted=True)  # after on_stored: the merge takes this image
         return None
 
     def _last_of_section(self, uav: int, pos: tuple[float, float, float], section: int, t_exposure_mono: float,

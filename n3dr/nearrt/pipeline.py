@@ -157,6 +157,8 @@ class SfmPipeline:
         self._iteration = 0
         self._merges_in_flight = 0
         """Merges scheduled and not finished (queued or running)."""
+        self._deferred_trigger: str | None = None
+        """A ``run_end`` noted while a merge was in flight: merged as soon as none is (:meth:`note_last_image`)."""
         self._refine_task: asyncio.Task[Any] | None = None
         self._resolve_task: asyncio.Task[Any] | None = None
         self.resolves = 0
@@ -168,6 +170,8 @@ class SfmPipeline:
         self.owner_max_s: dict[str, float] = {}
         self.frame_s: list[float] = []
         """Per frame: submit → registration attempted (the pipeline's per-image latency)."""
+        self.frame_stages: list[dict[str, float]] = []
+        """Per frame: that latency's stages (:meth:`stage_summary`)."""
         self.timings: dict[str, float] = {"extract_s": 0.0, "match_s": 0.0, "register_s": 0.0, "global_s": 0.0,
                                          "resolve_s": 0.0}
 
@@ -259,8 +263,11 @@ class SfmPipeline:
         while an earlier merge is still queued or running (a merge then would only wait behind it,
         and each merge costs the owner time: the images join the next one). ``t_mono``: the
         trigger's time (default now); ``trigger``: the merge's trigger name (``run_end``: the UAV's
-        run of new images ended, :class:`~n3dr.mission.recorder.FrameRecorder`)."""
+        run of new images ended, :class:`~n3dr.mission.recorder.FrameRecorder`; one noted while a
+        merge is in flight merges what is pending as soon as no merge is)."""
         if self._merges_in_flight > 0:
+            if trigger == "run_end":  # nothing more is coming from it: merge right after the running merge
+                self._deferred_trigger = trigger
             min_images = None
         if not self._closed and self.trigger.on_last_image(uav, min_images) == "section":
             self._schedule_merge(trigger, t_mono)
@@ -291,6 +298,18 @@ class SfmPipeline:
                 self._skip(name, "not registered (too few verified matches to the model)", what="unregistered")
         self.registered = set(rep.registered)
         return rep
+
+    def stage_summary(self) -> dict[str, dict[str, float]]:
+        """p50/p95/max (s) of each stage of the frames' latency: ``extract`` (a worker's run;
+        ``extract_wait`` queued for a worker), ``order`` (the duplicate check waits for the frame
+        before), ``add_image`` and ``add_matches`` (the owner, its queue included), ``match``
+        (``match_wait``), ``register`` (waiting for the owner's registration of the frame)."""
+        out: dict[str, dict[str, float]] = {}
+        for k in sorted({k for st in self.frame_stages for k in st}):
+            v = sorted(st[k] for st in self.frame_stages if k in st)
+            out[k] = {"p50": round(v[len(v) // 2], 3), "p95": round(v[min(len(v) - 1, int(0.95 * len(v)))], 3),
+                      "max": round(v[-1], 3)}
+        return out
 
     # -- internals
     def _checkable_prior(self, fr: Frame) -> tuple[float, ...] | None:
@@ -343,6 +362,18 @@ class SfmPipeline:
 
     async def _process(self, p: _Pending) -> None:
         fr = p.frame
+        st: dict[str, float] = {}
+        """Where this frame's time went (wall, seconds): ``*_wait_s`` queued for a process, ``*_s`` its run."""
+        mark = time.monotonic()
+
+        def lap(name: str, run_s: float | None = None) -> None:
+            nonlocal mark
+            now = time.monotonic()
+            if run_s is not None:
+                st[name + "_wait_s"] = max(0.0, now - mark - run_s)
+            st[name + "_s"] = now - mark if run_s is None else run_s
+            mark = now
+
         try:
             res: FeatureResult = await self.workers.run(
                 call_sfm, "extract_features",
@@ -350,8 +381,10 @@ class SfmPipeline:
                            self._roi(fr)),
             )
             self.timings["extract_s"] += res.elapsed_s
+            lap("extract", res.elapsed_s)
             if p.previous is not None:  # duplicates are judged in capture order
                 await p.previous
+            lap("order")
             if res.skip_reason:
                 self._skip(fr.key, res.skip_reason)
                 return
@@ -368,6 +401,7 @@ class SfmPipeline:
             )
             assert res.feature_path is not None
             await self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m, fr.prior_source))
+            lap("add_image")
             cands = select_match_candidates(
                 fr.prior_m, self._ingested_priors,
                 n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
@@ -391,11 +425,14 @@ class SfmPipeline:
                 self.pairs_prior_rejected += mr.n_prior_rejected
                 self.timings["match_s"] += mr.elapsed_s
                 path = mr.out_path
+                lap("match", mr.elapsed_s)
             waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
             self._reg_waiters[fr.key] = waiter
             await self._owner("add_matches", path, fr.key)
+            lap("add_matches")
             self._register_wake.set()
             await waiter
+            lap("register")
         except asyncio.CancelledError:
             raise
         except N3drError as e:
@@ -406,6 +443,7 @@ class SfmPipeline:
         finally:
             self._reg_waiters.pop(fr.key, None)
             self.frame_s.append(time.monotonic() - p.t_in)
+            self.frame_stages.append(st)
             if not p.checked.done():
                 p.checked.set_result(None)
             if not p.done.done():
@@ -478,6 +516,9 @@ class SfmPipeline:
             finally:
                 self._merges_in_flight -= 1
                 self._merge_requests.task_done()
+                if self._deferred_trigger is not None and self._merges_in_flight == 0 and not self._closed:
+                    deferred, self._deferred_trigger = self._deferred_trigger, None
+                    self._schedule_merge(deferred)
 
     def _maybe_refine_global(self, num_reg: int) -> None:
         """Start a global BA of a snapshot in the refiner process once the model has grown enough.

@@ -13,6 +13,7 @@ from n3dr.mission.geometry import (
     next_capture_position,
     orbit_waypoints,
     revisits,
+    run_ends,
     section_of,
     start_azimuth,
     static_spacing_rad,
@@ -97,3 +98,27 @@ def test_next_capture_position_goes_on_along_the_orbit() -> None:
     # hovering (1 mm of arc) or climbing in place: no prediction
     assert next_capture_position(here, (here[0] - 0.0007, here[1] + 0.0007, 1.2), c, r, sp) is None
     assert next_capture_position(here, (here[0], here[1], 0.8), c, r, sp) is None
+
+
+def _on_orbit(deg: float, r: float = 1.0, z: float = 1.2) -> tuple[float, float, float]:
+    return (r * math.cos(math.radians(deg)), r * math.sin(math.radians(deg)), z)
+
+
+def test_run_ends_when_the_next_capture_would_be_skipped() -> None:
+    """A run's end predicted from the motion: the next capture (6 degrees on, r = 1 m) lands on an
+    earlier image of the UAV (turned back) or in a covered region, or the UAV hovers."""
+    c, r, sp = (0.0, 0.0, 0.5), 1.0, math.radians(6)
+    stored = [_on_orbit(a) for a in (22.0, 28.0, 34.0)]  # counter-clockwise run, last image at 40 is excluded
+    here, before = _on_orbit(40.0), _on_orbit(39.0)
+    assert not run_ends(here, before, c, r, sp, stored_m=stored)  # going on: 46 degrees is new
+    # turned back 2 degrees past the last image: the next capture at 36 is 2 degrees from the image at 34
+    assert run_ends(_on_orbit(42.0), _on_orbit(43.0), c, r, sp, stored_m=stored)
+    # the same without the novel-view rule (stored_m None): no skip predicted
+    assert not run_ends(_on_orbit(42.0), _on_orbit(43.0), c, r, sp)
+    # heading into a covered region (45-90 degrees)
+    covered = lambda p: 45.0 <= math.degrees(math.atan2(p[1], p[0])) < 90.0  # noqa: E731
+    assert run_ends(here, before, c, r, sp, stored_m=stored, covered=covered)
+    assert not run_ends(_on_orbit(30.0), _on_orbit(29.0), c, r, sp, covered=covered)  # 36 is not covered
+    # hovering (1 mm of arc in the motion window): no new image soon
+    assert run_ends(here, (here[0] - 0.0007, here[1] + 0.0007, 1.2), c, r, sp, stored_m=stored)
+    assert not run_ends(here, None, c, r, sp, stored_m=stored)  # no motion known yet

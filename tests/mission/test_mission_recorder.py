@@ -1,0 +1,69 @@
+"""The recorder's run-end prediction from the pose feed (``FrameRecorder.watch_run``), hand-built poses."""
+
+from __future__ import annotations
+
+import math
+
+from n3dr.geometry import CameraIntrinsics
+from n3dr.link.crazyflie import Telemetry
+from n3dr.link.hub import PoseHistory
+from n3dr.mission.pilot import PilotState
+from n3dr.mission.recorder import FrameRecorder
+
+
+def _at(deg: float, r: float = 0.6, z: float = 1.0) -> tuple[float, float, float]:
+    return (r * math.cos(math.radians(deg)), r * math.sin(math.radians(deg)), z)
+
+
+def _recorder(ended: list[int]) -> FrameRecorder:
+    return FrameRecorder(
+        None, n_uavs=2, camera=CameraIntrinsics(324, 244, 183.0, 183.0, 162.0, 122.0), mount_pitch_down_rad=0.0,  # type: ignore[arg-type]
+        source="optitrack", image_budget=100, queue_size=4, spacing_rad=math.radians(16), radius_m=0.6,
+        section_of=lambda p: 0, on_stored=lambda fr: None, center_m=(0.0, 0.0, 1.0), novel_only=True,
+        on_run_end=ended.append,
+    )
+
+
+def _fly(h: PoseHistory, t0: float, deg0: float, deg1: float, n: int = 11, dt: float = 0.025) -> float:
+    """Samples from ``deg0`` to ``deg1`` along the 0.6 m orbit, one every ``dt``; returns the last time."""
+    for k in range(n):
+        h.add(Telemetry(t0 + k * dt, 0, _at(deg0 + (deg1 - deg0) * k / (n - 1)), 0.0))
+    return t0 + (n - 1) * dt
+
+
+def test_a_run_ends_when_the_uav_turns_back_over_its_images() -> None:
+    """UAV 0 stored images every 16 degrees up to 60; flying on (60 → 64) its run goes on; once it
+    turns back (66 → 64) its next capture (48) would revisit its image at 44: the run ends then,
+    once, not at the revisit skip 1-2 s later. The other UAV, a UAV not scanning and a closed run
+    are left alone."""
+    ended: list[int] = []
+    rec = _recorder(ended)
+    rec._stored_m[0] = [_at(a) for a in (12.0, 28.0, 44.0, 60.0)]
+    rec._run_open[0] = True
+    h = PoseHistory()
+    t = _fly(h, 100.0, 60.0, 64.0)
+    rec.watch_run(0, PilotState.SCAN, _at(64.0), t, h)
+    assert ended == [] and rec._run_open[0]
+    t = _fly(h, t + 0.025, 66.0, 64.0)  # turned back
+    rec.watch_run(0, PilotState.RETURN, _at(64.0), t, h)
+    assert ended == []  # not scanning: its images merge at the mission's end anyway
+    rec.watch_run(0, PilotState.SCAN, _at(64.0), t, h)
+    assert ended == [0] and not rec._run_open[0] and rec.run_ends_predicted == 1
+    rec.watch_run(0, PilotState.SCAN, _at(64.0), t + 0.1, h)
+    rec.watch_run(1, PilotState.SCAN, _at(64.0), t + 0.1, h)  # UAV 1 has no open run
+    assert ended == [0]
+
+
+def test_a_hovering_uav_ends_its_run_but_the_static_orbit_never_does() -> None:
+    ended: list[int] = []
+    rec = _recorder(ended)
+    rec._stored_m[0] = [_at(a) for a in (28.0, 44.0)]
+    rec._run_open[0] = True
+    h = PoseHistory()
+    t = _fly(h, 50.0, 44.5, 44.5)  # holding still 0.5 degrees past its last image
+    rec.novel_only = False  # the static orbit: no dynamic skip, so no run to end
+    rec.watch_run(0, PilotState.SCAN, _at(44.5), t, h)
+    assert ended == []
+    rec.novel_only = True
+    rec.watch_run(0, PilotState.SCAN, _at(44.5), t + 0.1, h)
+    assert ended == [0]
