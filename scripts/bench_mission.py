@@ -41,17 +41,16 @@ from n3dr.mission.metrics import mission_report  # noqa: E402
 ROLES = ("daemon", "lab", "sfm-workers", "sfm-owner", "sfm-refiner", "other")
 
 
-def rss_roles_mb(pid: int) -> dict[str, float]:
-    """Resident memory (MiB) of ``pid`` (the daemon) and its descendants by role: the virtual lab
-    (``n3dr sim`` and its children), the SfM pools (their processes carry the pool's name), other."""
+def _roles(pid: int) -> list[tuple[object, str]]:
+    """``pid`` (the daemon) and its descendants with their role: the virtual lab (``n3dr sim`` and
+    its children), the SfM pools (their processes carry the pool's name), other."""
     import psutil
 
-    out = dict.fromkeys(ROLES, 0.0)
     try:
         root = psutil.Process(pid)
         procs = [root, *root.children(recursive=True)]
     except psutil.Error:
-        return out
+        return []
     lab: set[int] = set()
     for q in procs:
         with contextlib.suppress(psutil.Error):
@@ -59,11 +58,39 @@ def rss_roles_mb(pid: int) -> dict[str, float]:
             if q.pid in lab or ("n3dr" in cmd and "sim" in cmd):
                 lab.add(q.pid)
                 lab.update(c.pid for c in q.children(recursive=True))
+    out = []
     for q in procs:
         with contextlib.suppress(psutil.Error):
             name = q.name()
-            role = ("daemon" if q.pid == pid else "lab" if q.pid in lab else name if name in ROLES else "other")
-            out[role] += q.memory_info().rss / 2**20
+            out.append((q, "daemon" if q.pid == pid else "lab" if q.pid in lab else name if name in ROLES else "other"))
+    return out
+
+
+def rss_roles_mb(pid: int) -> dict[str, float]:
+    """Resident memory (MiB) of ``pid`` (the daemon) and its descendants by role (:func:`_roles`)."""
+    import psutil
+
+    out = dict.fromkeys(ROLES, 0.0)
+    for q, role in _roles(pid):
+        with contextlib.suppress(psutil.Error):
+            out[role] += q.memory_info().rss / 2**20  # type: ignore[attr-defined]
+    return {k: round(v, 1) for k, v in out.items()}
+
+
+def sample_cpu(pid: int, seen: dict[int, tuple[str, float]]) -> None:
+    """Record the CPU seconds (user + system) used so far by each process of ``pid``'s tree, by role."""
+    import psutil
+
+    for q, role in _roles(pid):
+        with contextlib.suppress(psutil.Error):
+            t = q.cpu_times()  # type: ignore[attr-defined]
+            seen[q.pid] = (role, t.user + t.system)  # type: ignore[attr-defined]
+
+
+def cpu_by_role(seen: dict[int, tuple[str, float]]) -> dict[str, float]:
+    out = dict.fromkeys(ROLES, 0.0)
+    for role, cpu in seen.values():
+        out[role] += cpu
     return {k: round(v, 1) for k, v in out.items()}
 
 
@@ -78,7 +105,9 @@ def fly(workdir: Path, args: list[str], timeout_s: float, sample_memory: bool = 
     th = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
     th.start()
     mem: list[dict] = []
+    cpu: dict[int, tuple[str, float]] = {}
     while proc.poll() is None and time.monotonic() - t0 < timeout_s:
+        sample_cpu(proc.pid, cpu)
         if sample_memory:
             roles = rss_roles_mb(proc.pid)
             mem.append({"t_s": round(time.monotonic() - t0, 1), "t_wall": round(time.time(), 2),
@@ -90,11 +119,14 @@ def fly(workdir: Path, args: list[str], timeout_s: float, sample_memory: bool = 
     th.join(5)
     sess = [ln for ln in lines if ln.startswith("session: ")]
     wall = time.monotonic() - t0
-    global LAST_OTHER_CORES
+    global LAST_OTHER_CORES, LAST_CPU_S
     LAST_OTHER_CORES = round(max(0.0, (_busy_s() - busy0) - (_ours_s() - ours0)) / wall, 2)
+    LAST_CPU_S = cpu_by_role(cpu)
     return proc.returncode, Path(sess[-1].split(": ", 1)[1].strip()) if sess else None, mem, wall
 
 
+LAST_CPU_S: dict[str, float] = {}
+"""CPU seconds of the last run by role (sampled every 0.5 s: a process's last half second is missed)."""
 LAST_OTHER_CORES = 0.0
 """CPU cores kept busy by processes outside this benchmark during its last run (the machine's 2 cores are
 shared: a figure measured beside another engineer's job is labelled by this)."""
@@ -238,7 +270,7 @@ def main() -> int:
         for label, tree in trees:
             rc, session, _, wall = fly(work, args, a.time_limit + 120, tree=tree)
             row = {"scene": scene, "seed": seed, "budget": budget, "policy": pol, "positioning": pos, "exit_code": rc,
-                   "wall_s": round(wall, 1), "other_cpu_cores": LAST_OTHER_CORES, "session": str(session) if session else None}
+                   "wall_s": round(wall, 1), "other_cpu_cores": LAST_OTHER_CORES, "cpu_s_by_role": LAST_CPU_S, "session": str(session) if session else None}
             if a.baseline_tree:
                 row["tree"] = label
             if session is not None:

@@ -52,7 +52,14 @@ from n3dr.nearrt.jobs import (
     ResolveJob,
     ResolveResult,
 )
-from n3dr.nearrt.pool import ProcessPool, call_owner, call_sfm, owner_init, worker_init
+from n3dr.nearrt.pool import (
+    ProcessPool,
+    background_init,
+    call_owner,
+    call_sfm,
+    owner_init,
+    worker_init,
+)
 from n3dr.nearrt.records import Frame, MergeOutcome
 from n3dr.nearrt.roi import as_rigid_transform, project_box_roi
 from n3dr.nearrt.triggers import MergeTrigger, select_match_candidates
@@ -115,7 +122,7 @@ class SfmPipeline:
             retries=cfg.job_retries,
             name="sfm-owner",
         )
-        self.refiner = ProcessPool(1, initializer=worker_init, retries=cfg.job_retries, name="sfm-refiner")
+        self.refiner = ProcessPool(1, initializer=background_init, retries=cfg.job_retries, name="sfm-refiner")
         self.trigger = MergeTrigger(cfg.idle_merge_s, cfg.min_merge_images)
         self.skipped: list[dict[str, Any]] = []
         self.merges: list[MergeOutcome] = []

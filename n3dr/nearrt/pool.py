@@ -78,6 +78,18 @@ def worker_init() -> None:
     _exit_with_parent()
 
 
+BACKGROUND_NICE = 10
+"""Niceness of the refiner process: its global BA and re-solves run off the merge path, so on 2
+shared cores they yield to the workers and the owner (whose work a merge waits for)."""
+
+
+def background_init() -> None:
+    """Initializer of the refiner: a worker at lower CPU priority (:data:`BACKGROUND_NICE`)."""
+    worker_init()
+    with contextlib.suppress(OSError):
+        os.nice(BACKGROUND_NICE)
+
+
 def owner_init(work_dir: str, image_root: str, cfg_json: dict[str, Any], object_box: Any = None) -> None:
     """Initializer of the owner process: single-threaded, then open the live model."""
     single_thread_env()
