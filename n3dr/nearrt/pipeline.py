@@ -26,7 +26,6 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from n3dr.errors import InputError, N3drError
+from n3dr.errors import N3drError
 from n3dr.nearrt.config import PRIOR_CHECK_SOURCES, SfmConfig
 from n3dr.nearrt.jobs import (
     CameraSpec,
@@ -46,11 +45,7 @@ from n3dr.nearrt.jobs import (
     MatchResult,
     MatchSettings,
     MergeReport,
-    RefineJob,
-    RefineResult,
     RegisterReport,
-    ResolveJob,
-    ResolveResult,
 )
 from n3dr.nearrt.pool import (
     ProcessPool,
@@ -60,7 +55,8 @@ from n3dr.nearrt.pool import (
     owner_init,
     worker_init,
 )
-from n3dr.nearrt.records import Frame, MergeOutcome
+from n3dr.nearrt.records import Frame, MergeOutcome, _as_box, _as_position, _finite
+from n3dr.nearrt.refiner import RefinerMixin
 from n3dr.nearrt.roi import as_rigid_transform, project_box_roi
 from n3dr.nearrt.triggers import MergeTrigger, select_match_candidates
 from n3dr.session import atomic_write_json
@@ -82,7 +78,7 @@ class _Pending:
     previous: asyncio.Future[None] | None
 
 
-class SfmPipeline:
+class SfmPipeline(RefinerMixin):
     """Streaming incremental SfM on a worker pool plus one owner process."""
 
     def __init__(
@@ -527,65 +523,6 @@ class SfmPipeline:
                     deferred, self._deferred_trigger = self._deferred_trigger, None
                     self._schedule_merge(deferred)
 
-    def _maybe_refine_global(self, num_reg: int) -> None:
-        """Start a global BA of a snapshot in the refiner process once the model has grown enough.
-
-        The owner only writes the snapshot (tens of ms) and later copies the refined poses
-        and points back (:meth:`LiveModel.adopt`); the BA itself never holds the owner, so
-        a merge never waits for one. Small models (``inline_global_max_images``) are
-        refined by the owner itself as they grow.
-        """
-        if self._refine_task is not None or num_reg <= self.cfg.inline_global_max_images:
-            return
-        grown = num_reg - self._refined_at
-        if grown < max(self.cfg.global_refine_min_new_images, self.cfg.refine_growth_fraction * self._refined_at):
-            return
-        self._refine_task = self._spawn(self._refine_snapshot())
-
-    async def _refine_snapshot(self) -> None:
-        try:
-            snap, out = self.work_dir / "snapshot", self.work_dir / "refined"
-            n = await self._owner("snapshot", str(snap))
-            if n == 0:
-                return
-            res: RefineResult = await self.refiner.run(
-                call_sfm, "refine_snapshot",
-                RefineJob(str(snap), str(out), self.cfg.global_ba_max_iterations, self.cfg.global_ba_max_time_s),
-            )
-            self.timings["global_s"] += res.elapsed_s
-            await self._owner("adopt", res.out_dir)
-            self._refined_at = n
-            self.refinements += 1
-        finally:
-            self._refine_task = None
-
-    async def _resolve_from_scratch(self) -> None:
-        """The re-solve a merge asked for (:mod:`~n3dr.nearrt.resolve`): the owner copies the
-        database, the refiner process solves the copy from scratch, the owner adopts the result
-        if it fits; merges and registrations go on meanwhile."""
-        try:
-            model_dir, failure = None, ""
-            try:
-                job: ResolveJob = await self._owner("resolve_snapshot", str(self.work_dir / "resolve"))
-                res: ResolveResult = await self.refiner.run(call_sfm, "resolve_database", job)
-                self.timings["resolve_s"] += res.elapsed_s
-                model_dir = res.model_dir
-            except asyncio.CancelledError:
-                raise
-            except Exception as e:  # the live model stays; the next merge's reason says why
-                log.exception("sfm: re-solve failed")
-                failure = f"re-solve failed: {type(e).__name__}: {e}"
-            names: tuple[str, ...] = await self._owner("resolve_done", model_dir, failure)
-            self.resolves += 1
-            self.registered.update(names)
-            for k in names:  # registered by the re-solve: the owner will not try them again
-                fut = self._reg_waiters.get(k)
-                if fut is not None and not fut.done():
-                    fut.set_result(True)
-            self._register_wake.set()  # images registered after the copy go back into the model
-        finally:
-            self._resolve_task = None
-
     def _take_batch(self) -> list[_Pending]:
         batch, self._since_merge = self._since_merge, []
         self.trigger.merged()
@@ -628,34 +565,3 @@ class SfmPipeline:
             # Off the latency path, after the cloud is out: the crash-recovery copy of the live model.
             await self._owner("checkpoint")
             return m
-
-
-def _as_position(p: Any) -> tuple[float, float, float] | None:
-    """A finite (x, y, z) tuple of floats, or None when ``p`` is absent or not one."""
-    if p is None:
-        return None
-    try:
-        vals = tuple(float(v) for v in p)
-    except (TypeError, ValueError):
-        return None
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-        return None
-    return vals  # type: ignore[return-value]
-
-
-def _as_box(box: Any) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(centre (3,), half extent (3,))`` as finite float arrays; :class:`InputError` when malformed."""
-    if box is None:
-        return None
-    try:
-        c, h = (np.asarray(v, dtype=float).reshape(3) for v in box)
-    except (TypeError, ValueError):
-        raise InputError(f"object_box_m must be (centre (3,), half extent (3,)), got {box!r}") from None
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(h)) and np.all(h > 0)):
-        raise InputError(f"object_box_m: centre and half extent must be finite, half extent > 0, got {box!r}")
-    return c, h
-
-
-def _finite(d: dict[str, Any]) -> dict[str, Any]:
-    """JSON-safe copy: NaN/inf become None."""
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}

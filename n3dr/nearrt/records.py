@@ -1,11 +1,16 @@
 """What the streaming SfM pipeline takes and gives: :class:`Frame` (one captured image) and
-:class:`MergeOutcome` (one merge, also its ``sfm_update`` journal record)."""
+:class:`MergeOutcome` (one merge, also its ``sfm_update`` journal record), and the checks of
+their fields (finite positions, the object box, JSON-safe records)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
+from n3dr.errors import InputError
 from n3dr.geometry import CameraIntrinsics
 
 
@@ -71,3 +76,34 @@ class MergeOutcome:
     resolving: bool = False
     """A re-solve from scratch (refiner process) was running when the merge ended: started by
     this merge (the model is broken, ``reason``) or an earlier one; the merge did not wait for it."""
+
+
+def _as_position(p: Any) -> tuple[float, float, float] | None:
+    """A finite (x, y, z) tuple of floats, or None when ``p`` is absent or not one."""
+    if p is None:
+        return None
+    try:
+        vals = tuple(float(v) for v in p)
+    except (TypeError, ValueError):
+        return None
+    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+        return None
+    return vals  # type: ignore[return-value]
+
+
+def _as_box(box: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(centre (3,), half extent (3,))`` as finite float arrays; :class:`InputError` when malformed."""
+    if box is None:
+        return None
+    try:
+        c, h = (np.asarray(v, dtype=float).reshape(3) for v in box)
+    except (TypeError, ValueError):
+        raise InputError(f"object_box_m must be (centre (3,), half extent (3,)), got {box!r}") from None
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(h)) and np.all(h > 0)):
+        raise InputError(f"object_box_m: centre and half extent must be finite, half extent > 0, got {box!r}")
+    return c, h
+
+
+def _finite(d: dict[str, Any]) -> dict[str, Any]:
+    """JSON-safe copy: NaN/inf become None."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
