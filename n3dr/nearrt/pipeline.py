@@ -26,7 +26,6 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
-import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -34,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from n3dr.errors import InputError, N3drError
+from n3dr.errors import N3drError
 from n3dr.nearrt.config import PRIOR_CHECK_SOURCES, SfmConfig
 from n3dr.nearrt.jobs import (
     CameraSpec,
@@ -46,14 +45,18 @@ from n3dr.nearrt.jobs import (
     MatchResult,
     MatchSettings,
     MergeReport,
-    RefineJob,
-    RefineResult,
     RegisterReport,
-    ResolveJob,
-    ResolveResult,
 )
-from n3dr.nearrt.pool import ProcessPool, call_owner, call_sfm, owner_init, worker_init
-from n3dr.nearrt.records import Frame, MergeOutcome
+from n3dr.nearrt.pool import (
+    ProcessPool,
+    background_init,
+    call_owner,
+    call_sfm,
+    owner_init,
+    worker_init,
+)
+from n3dr.nearrt.records import Frame, MergeOutcome, _as_box, _as_position, _finite
+from n3dr.nearrt.refiner import RefinerMixin
 from n3dr.nearrt.roi import as_rigid_transform, project_box_roi
 from n3dr.nearrt.triggers import MergeTrigger, select_match_candidates
 from n3dr.session import atomic_write_json
@@ -75,7 +78,7 @@ class _Pending:
     previous: asyncio.Future[None] | None
 
 
-class SfmPipeline:
+class SfmPipeline(RefinerMixin):
     """Streaming incremental SfM on a worker pool plus one owner process."""
 
     def __init__(
@@ -115,7 +118,7 @@ class SfmPipeline:
             retries=cfg.job_retries,
             name="sfm-owner",
         )
-        self.refiner = ProcessPool(1, initializer=worker_init, retries=cfg.job_retries, name="sfm-refiner")
+        self.refiner = ProcessPool(1, initializer=background_init, retries=cfg.job_retries, name="sfm-refiner")
         self.trigger = MergeTrigger(cfg.idle_merge_s, cfg.min_merge_images)
         self.skipped: list[dict[str, Any]] = []
         self.merges: list[MergeOutcome] = []
@@ -157,6 +160,8 @@ class SfmPipeline:
         self._iteration = 0
         self._merges_in_flight = 0
         """Merges scheduled and not finished (queued or running)."""
+        self._deferred_trigger: str | None = None
+        """A ``run_end`` noted while a merge was in flight: merged as soon as none is (:meth:`note_last_image`)."""
         self._refine_task: asyncio.Task[Any] | None = None
         self._resolve_task: asyncio.Task[Any] | None = None
         self.resolves = 0
@@ -168,6 +173,8 @@ class SfmPipeline:
         self.owner_max_s: dict[str, float] = {}
         self.frame_s: list[float] = []
         """Per frame: submit → registration attempted (the pipeline's per-image latency)."""
+        self.frame_stages: list[dict[str, float]] = []
+        """Per frame: that latency's stages (:meth:`stage_summary`)."""
         self.timings: dict[str, float] = {"extract_s": 0.0, "match_s": 0.0, "register_s": 0.0, "global_s": 0.0,
                                          "resolve_s": 0.0}
 
@@ -259,8 +266,11 @@ class SfmPipeline:
         while an earlier merge is still queued or running (a merge then would only wait behind it,
         and each merge costs the owner time: the images join the next one). ``t_mono``: the
         trigger's time (default now); ``trigger``: the merge's trigger name (``run_end``: the UAV's
-        run of new images ended, :class:`~n3dr.mission.recorder.FrameRecorder`)."""
+        run of new images ended, :class:`~n3dr.mission.recorder.FrameRecorder`; one noted while a
+        merge is in flight merges what is pending as soon as no merge is)."""
         if self._merges_in_flight > 0:
+            if trigger == "run_end":  # nothing more is coming from it: merge right after the running merge
+                self._deferred_trigger = trigger
             min_images = None
         if not self._closed and self.trigger.on_last_image(uav, min_images) == "section":
             self._schedule_merge(trigger, t_mono)
@@ -291,6 +301,18 @@ class SfmPipeline:
                 self._skip(name, "not registered (too few verified matches to the model)", what="unregistered")
         self.registered = set(rep.registered)
         return rep
+
+    def stage_summary(self) -> dict[str, dict[str, float]]:
+        """p50/p95/max (s) of each stage of the frames' latency: ``extract`` (a worker's run;
+        ``extract_wait`` queued for a worker), ``order`` (the duplicate check waits for the frame
+        before), ``add_image`` and ``add_matches`` (the owner, its queue included), ``match``
+        (``match_wait``), ``register`` (waiting for the owner's registration of the frame)."""
+        out: dict[str, dict[str, float]] = {}
+        for k in sorted({k for st in self.frame_stages for k in st}):
+            v = sorted(st[k] for st in self.frame_stages if k in st)
+            out[k] = {"p50": round(v[len(v) // 2], 3), "p95": round(v[min(len(v) - 1, int(0.95 * len(v)))], 3),
+                      "max": round(v[-1], 3)}
+        return out
 
     # -- internals
     def _checkable_prior(self, fr: Frame) -> tuple[float, ...] | None:
@@ -343,6 +365,18 @@ class SfmPipeline:
 
     async def _process(self, p: _Pending) -> None:
         fr = p.frame
+        st: dict[str, float] = {}
+        """Where this frame's time went (wall, seconds): ``*_wait_s`` queued for a process, ``*_s`` its run."""
+        mark = time.monotonic()
+
+        def lap(name: str, run_s: float | None = None) -> None:
+            nonlocal mark
+            now = time.monotonic()
+            if run_s is not None:
+                st[name + "_wait_s"] = max(0.0, now - mark - run_s)
+            st[name + "_s"] = now - mark if run_s is None else run_s
+            mark = now
+
         try:
             res: FeatureResult = await self.workers.run(
                 call_sfm, "extract_features",
@@ -350,8 +384,10 @@ class SfmPipeline:
                            self._roi(fr)),
             )
             self.timings["extract_s"] += res.elapsed_s
+            lap("extract", res.elapsed_s)
             if p.previous is not None:  # duplicates are judged in capture order
                 await p.previous
+            lap("order")
             if res.skip_reason:
                 self._skip(fr.key, res.skip_reason)
                 return
@@ -368,6 +404,7 @@ class SfmPipeline:
             )
             assert res.feature_path is not None
             await self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m, fr.prior_source))
+            lap("add_image")
             cands = select_match_candidates(
                 fr.prior_m, self._ingested_priors,
                 n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
@@ -391,11 +428,14 @@ class SfmPipeline:
                 self.pairs_prior_rejected += mr.n_prior_rejected
                 self.timings["match_s"] += mr.elapsed_s
                 path = mr.out_path
+                lap("match", mr.elapsed_s)
             waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
             self._reg_waiters[fr.key] = waiter
             await self._owner("add_matches", path, fr.key)
+            lap("add_matches")
             self._register_wake.set()
             await waiter
+            lap("register")
         except asyncio.CancelledError:
             raise
         except N3drError as e:
@@ -406,6 +446,7 @@ class SfmPipeline:
         finally:
             self._reg_waiters.pop(fr.key, None)
             self.frame_s.append(time.monotonic() - p.t_in)
+            self.frame_stages.append(st)
             if not p.checked.done():
                 p.checked.set_result(None)
             if not p.done.done():
@@ -478,65 +519,9 @@ class SfmPipeline:
             finally:
                 self._merges_in_flight -= 1
                 self._merge_requests.task_done()
-
-    def _maybe_refine_global(self, num_reg: int) -> None:
-        """Start a global BA of a snapshot in the refiner process once the model has grown enough.
-
-        The owner only writes the snapshot (tens of ms) and later copies the refined poses
-        and points back (:meth:`LiveModel.adopt`); the BA itself never holds the owner, so
-        a merge never waits for one. Small models (``inline_global_max_images``) are
-        refined by the owner itself as they grow.
-        """
-        if self._refine_task is not None or num_reg <= self.cfg.inline_global_max_images:
-            return
-        grown = num_reg - self._refined_at
-        if grown < max(self.cfg.global_refine_min_new_images, self.cfg.refine_growth_fraction * self._refined_at):
-            return
-        self._refine_task = self._spawn(self._refine_snapshot())
-
-    async def _refine_snapshot(self) -> None:
-        try:
-            snap, out = self.work_dir / "snapshot", self.work_dir / "refined"
-            n = await self._owner("snapshot", str(snap))
-            if n == 0:
-                return
-            res: RefineResult = await self.refiner.run(
-                call_sfm, "refine_snapshot",
-                RefineJob(str(snap), str(out), self.cfg.global_ba_max_iterations, self.cfg.global_ba_max_time_s),
-            )
-            self.timings["global_s"] += res.elapsed_s
-            await self._owner("adopt", res.out_dir)
-            self._refined_at = n
-            self.refinements += 1
-        finally:
-            self._refine_task = None
-
-    async def _resolve_from_scratch(self) -> None:
-        """The re-solve a merge asked for (:mod:`~n3dr.nearrt.resolve`): the owner copies the
-        database, the refiner process solves the copy from scratch, the owner adopts the result
-        if it fits; merges and registrations go on meanwhile."""
-        try:
-            model_dir, failure = None, ""
-            try:
-                job: ResolveJob = await self._owner("resolve_snapshot", str(self.work_dir / "resolve"))
-                res: ResolveResult = await self.refiner.run(call_sfm, "resolve_database", job)
-                self.timings["resolve_s"] += res.elapsed_s
-                model_dir = res.model_dir
-            except asyncio.CancelledError:
-                raise
-            except Exception as e:  # the live model stays; the next merge's reason says why
-                log.exception("sfm: re-solve failed")
-                failure = f"re-solve failed: {type(e).__name__}: {e}"
-            names: tuple[str, ...] = await self._owner("resolve_done", model_dir, failure)
-            self.resolves += 1
-            self.registered.update(names)
-            for k in names:  # registered by the re-solve: the owner will not try them again
-                fut = self._reg_waiters.get(k)
-                if fut is not None and not fut.done():
-                    fut.set_result(True)
-            self._register_wake.set()  # images registered after the copy go back into the model
-        finally:
-            self._resolve_task = None
+                if self._deferred_trigger is not None and self._merges_in_flight == 0 and not self._closed:
+                    deferred, self._deferred_trigger = self._deferred_trigger, None
+                    self._schedule_merge(deferred)
 
     def _take_batch(self) -> list[_Pending]:
         batch, self._since_merge = self._since_merge, []
@@ -580,34 +565,3 @@ class SfmPipeline:
             # Off the latency path, after the cloud is out: the crash-recovery copy of the live model.
             await self._owner("checkpoint")
             return m
-
-
-def _as_position(p: Any) -> tuple[float, float, float] | None:
-    """A finite (x, y, z) tuple of floats, or None when ``p`` is absent or not one."""
-    if p is None:
-        return None
-    try:
-        vals = tuple(float(v) for v in p)
-    except (TypeError, ValueError):
-        return None
-    if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
-        return None
-    return vals  # type: ignore[return-value]
-
-
-def _as_box(box: Any) -> tuple[np.ndarray, np.ndarray] | None:
-    """``(centre (3,), half extent (3,))`` as finite float arrays; :class:`InputError` when malformed."""
-    if box is None:
-        return None
-    try:
-        c, h = (np.asarray(v, dtype=float).reshape(3) for v in box)
-    except (TypeError, ValueError):
-        raise InputError(f"object_box_m must be (centre (3,), half extent (3,)), got {box!r}") from None
-    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(h)) and np.all(h > 0)):
-        raise InputError(f"object_box_m: centre and half extent must be finite, half extent > 0, got {box!r}")
-    return c, h
-
-
-def _finite(d: dict[str, Any]) -> dict[str, Any]:
-    """JSON-safe copy: NaN/inf become None."""
-    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
