@@ -15,7 +15,8 @@ planned orbit), seed 0.
   frame against ``truth/object.ply`` (accuracy / completeness / F-score at 1 and 2 cm, points
   inside the mission's object box + 2 cm).
 * ``nerf``: ``n3dr reconstruct SESSION --preset cpu`` on ``printed`` (``--nerf-minutes``, the
-  issue's 10 minutes) and ``tall`` (``--fscore-minutes``) with ``optitrack``: held-out
+  issue's 10 minutes) and ``tall`` (``--fscore-minutes``) with ``optitrack`` (``--nerf-positioning
+  loco``: Loco sessions, the cloud also scored after n3dr evaluate's alignment): held-out
   object PSNR (pixels of the object mask, ray-cast from ``truth/object_mesh.ply`` at the true
   pose), full-frame PSNR / SSIM / LPIPS, the world-frame ``point_cloud.ply`` inside the object box
   against ``truth/object.ply`` (no alignment), and the time split SfM / fusion / NeRF / export.
@@ -326,13 +327,13 @@ def object_psnr(run: Path, session: Path, metrics: dict) -> dict:
             "object_pixel_fraction": float(np.mean(fracs)) if fracs else None}
 
 
-def bench_nerf(work: Path, n_images: int, scene: str, minutes: float) -> dict:
+def bench_nerf(work: Path, n_images: int, scene: str, minutes: float, positioning: str = "optitrack") -> dict:
     from rich.console import Console
 
     from n3dr.config import load_config
     from n3dr.fusion.reconstruct import reconstruct_session
 
-    s = make_session(work, scene, "optitrack", n_images)
+    s = make_session(work, scene, positioning, n_images)
     cfg = load_config(overrides={"nerf.preset": "cpu", "nerf.max_minutes": minutes, "nerf.threads": 2,
                                  "nerf.resume": False})
     run = s / f"nerf_{minutes:g}min"
@@ -351,8 +352,9 @@ def bench_nerf(work: Path, n_images: int, scene: str, minutes: float) -> dict:
 
     fus = m["fusion"]
     pc = run / "point_cloud.ply"
-    cloud = cloud_figures(np.asarray(o3d.io.read_point_cloud(str(pc)).points), s, np.asarray(fus["object_bbox_m"])) if pc.exists() else None
-    return {"scene": scene, "positioning": "optitrack", "nerf_minutes": minutes, "images_taken": fus["images_taken"],
+    cloud = (cloud_figures(np.asarray(o3d.io.read_point_cloud(str(pc)).points), s, np.asarray(fus["object_bbox_m"]),
+                           aligned=positioning == "loco") if pc.exists() else None)
+    return {"scene": scene, "positioning": positioning, "object_source": fus.get("object_source"), "nerf_minutes": minutes, "images_taken": fus["images_taken"],
             "images_used": fus["images_used"], "held_out": m.get("test", {}).get("mean"), "object": object_psnr(run, s, m),
             "point_cloud_world": cloud, "timings_s": m["timings_s"], "train": m["train"], "wall_s": wall,
             "load_avg_before": la, "load_avg_after": load_avg()}
@@ -368,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--nerf-minutes", type=float, default=10.0, help="cpu-preset budget on printed (the issue: 10)")
     ap.add_argument("--fscore-minutes", type=float, default=3.0, help="cpu-preset budget on tall (F-score only)")
     ap.add_argument("--scenes", default="printed,tall", help="NeRF part: scenes (first gets --nerf-minutes)")
+    ap.add_argument("--nerf-positioning", choices=["optitrack", "loco"], default="optitrack",
+                    help="NeRF part: the sessions' positioning noise (loco: world-frame figures and those after n3dr evaluate's alignment)")
     ap.add_argument("--work", type=Path, default=Path("/tmp/n3dr_bench_fusion"))
     a = ap.parse_args(argv)
     a.work.mkdir(parents=True, exist_ok=True)
@@ -377,7 +381,8 @@ def main(argv: list[str] | None = None) -> int:
     if a.part in ("nerf", "all"):
         res["nerf"] = []
         for i, scene in enumerate(a.scenes.split(",")):
-            res["nerf"].append(bench_nerf(a.work, a.n_images, scene, a.nerf_minutes if i == 0 else a.fscore_minutes))
+            res["nerf"].append(bench_nerf(a.work, a.n_images, scene, a.nerf_minutes if i == 0 else a.fscore_minutes,
+                                          a.nerf_positioning))
             print(json.dumps({k: res["nerf"][-1][k] for k in ("scene", "held_out", "object", "point_cloud_world", "timings_s")}))
     if a.part == "loco-missions":
         res["loco_missions"] = bench_loco_missions(a.work, [int(x) for x in a.seeds.split(",")], a.mission_images)
