@@ -291,10 +291,7 @@ class SfmPipeline(RefinerMixin):
         """End of capture: merge the rest, then the final model (global refinement) to ``out_dir``."""
         await self.merge_now("final")
         await self._merges_idle()
-        for task in (self._resolve_task, self._refine_task):  # the final model starts from their results
-            if task is not None:
-                with contextlib.suppress(Exception):
-                    await task
+        await self.wait_refiner()  # the final model starts from their results
         rep: MergeReport = await self._owner("finalize", str(out_dir))
         for name in await self._owner("unregistered"):
             if not any(s["file"] == name for s in self.skipped):

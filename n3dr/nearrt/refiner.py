@@ -10,6 +10,7 @@ snapshot or the database copy and adopts the result, so a merge never waits for 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 from typing import Any
 
@@ -38,6 +39,13 @@ class RefinerMixin:
     async def _owner(self, method: str, *args: Any) -> Any: ...  # SfmPipeline's
 
     def _spawn(self, coro: Any) -> asyncio.Task[Any]: ...  # SfmPipeline's
+
+    async def wait_refiner(self) -> None:
+        """Wait until a running re-solve and global refinement are done (adopted or not)."""
+        for task in (self._resolve_task, self._refine_task):
+            if task is not None:
+                with contextlib.suppress(Exception):
+                    await task
 
     def _maybe_refine_global(self, num_reg: int) -> None:
         """Start a global BA of a snapshot in the refiner process once the model has grown enough.

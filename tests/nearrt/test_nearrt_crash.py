@@ -24,7 +24,13 @@ async def test_owner_and_worker_deaths_are_survived(fox_dir: Path, tmp_path: Pat
         for f in frames[:12]:
             await pipe.submit(f)
         first = await pipe.merge_now()
-        assert first is not None and first.num_reg >= 8
+        assert first is not None
+        if first.num_reg < 8:
+            # the live model broke (a poor first pair, depending on which images were in when the owner
+            # first registered): the merge served it and asked for a re-solve off the merge path
+            assert first.resolving, first.reason
+            await pipe.wait_refiner()
+        assert len(pipe.registered) >= 8
         # kill the owner (it holds the database and the live model) and one worker
         os.kill(pipe.owner.pids()[0], signal.SIGKILL)
         os.kill(pipe.workers.pids()[0], signal.SIGKILL)
