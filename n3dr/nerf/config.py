@@ -35,6 +35,6 @@ class NerfConfig(Section):
     video_frames: int = Field(24, ge=2, description="Frames of the orbit video.")
     export_scale: float = Field(0.5, gt=0.0, le=1.0, description="Image scale of the orbit video and the point-cloud renders (CPU rendering is slow).")
     point_cloud_views: int = Field(
-        24, ge=1,
-        description="Training views rendered (at export_scale) for the depth point cloud; 8 saw too little of a 250-image session's object (completeness 0.47 at 1 cm against 0.79 with 24, same model).",
+        48, ge=1,
+        description="Training views rendered (at export_scale) for the depth point cloud; 8 saw too little of a 250-image session's object (completeness 0.47 at 1 cm against 0.79 with 24, same model), 24 too little of the demo's (0.711 against 0.749 with 48).",
     )
