@@ -224,3 +224,22 @@ def test_nerf_non_rt_cell_scores_the_nerf_cloud(quick_run, tmp_path) -> None:
     assert int(nerf["posed"]) == int(nerf["images"]) == 16
     assert int(nerf["points"]) >= 200 and float(nerf["accuracy_0.02"]) >= 0.5, nerf
     assert rows["near-rt"]["nerf_steps"] == ""  # the near-RT row is the SfM cloud, no NeRF
+
+
+def test_every_experiment_file_loads_and_the_nerf_files_use_the_nerf() -> None:
+    """configs/experiments/*.toml are valid (full and --quick); the paper-nerf files train the NeRF
+    as their non-RT phase on paper.toml's pool (the same pool spec, so `--pools` shares it)."""
+    from n3dr.evaluate.experiment import _pool_spec, load_experiment
+
+    files = sorted(PAPER.parent.glob("*.toml"))
+    assert {f.stem for f in files} >= {"paper", "paper-nerf", "paper-nerf-poses"}
+    paper = load_experiment(PAPER)
+    for f in files:
+        for quick in (False, True):
+            spec = load_experiment(f, quick=quick)
+            assert spec.grid(), f
+        spec = load_experiment(f)
+        if f.stem.startswith("paper-nerf"):
+            assert spec.cells.nonrt == "nerf" and spec.cells.nerf_minutes >= 1.0
+            assert _pool_spec(spec, "printed").key == _pool_spec(paper, "printed").key
+            assert {ph for ph, _ in spec.cells.combos} >= {"non-rt"}
