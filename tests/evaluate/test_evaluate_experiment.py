@@ -241,5 +241,5 @@ def test_every_experiment_file_loads_and_the_nerf_files_use_the_nerf() -> None:
         spec = load_experiment(f)
         if f.stem.startswith("paper-nerf"):
             assert spec.cells.nonrt == "nerf" and spec.cells.nerf_minutes >= 1.0
-            assert _pool_spec(spec, "printed").key == _pool_spec(paper, "printed").key
+            assert _pool_spec(spec, "printed").key() == _pool_spec(paper, "printed").key()
             assert {ph for ph, _ in spec.cells.combos} >= {"non-rt"}
