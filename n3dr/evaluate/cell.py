@@ -84,6 +84,8 @@ class CellSettings:
     """The non-RT reconstruction: ``nerf`` or ``triangulation`` (:mod:`n3dr.evaluate.nonrt`)."""
     nerf_minutes: float = 3.0
     """``nonrt = "nerf"``: training minutes per (cell, pose source)."""
+    nerf_iters: int | None = None
+    """``nonrt = "nerf"``: also stop after this many steps (whichever comes first)."""
 
 
 @dataclass

@@ -98,6 +98,8 @@ class CellSection(_M):
     nonrt: Literal["triangulation", "nerf"] = Field(
         "triangulation", description="The non-RT reconstruction: nerf (our NeRF, the cpu preset, as n3dr reconstruct: minutes per cell) or triangulation (every verified match triangulated with the cell's poses; seconds).")
     nerf_minutes: float = Field(3.0, gt=0.0, le=60.0, description="nonrt = nerf: training minutes per cell and pose source (one core per cell).")
+    nerf_iters: int | None = Field(
+        None, ge=1, description="nonrt = nerf: also stop after this many training steps (whichever comes first; the tests use it so a cell trains the same steps on a loaded machine).")
 
 
 class ExperimentSpec(_M):
@@ -189,7 +191,8 @@ def _cell_settings(spec: ExperimentSpec):
     return CellSettings(combos=tuple(tuple(x) for x in c.combos), seed_fraction=c.seed_fraction, seed_images=c.seed_images,
                         step_images=c.step_images,
                         crop_margin_m=c.crop_margin_m, coarse_margin_m=c.coarse_margin_m, reference_points=c.reference_points,
-                        nonrt=c.nonrt, nerf_minutes=c.nerf_minutes, evaluation=dict(spec.evaluation))
+                        nonrt=c.nonrt, nerf_minutes=c.nerf_minutes, nerf_iters=c.nerf_iters,
+                        evaluation=dict(spec.evaluation))
 
 
 def _settings_hash(spec: ExperimentSpec) -> str:

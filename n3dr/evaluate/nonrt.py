@@ -124,7 +124,8 @@ def nerf_cloud(pool: Pool, images: list[PoolImage], poses: dict[str, np.ndarray]
     run = Path(work_dir) / f"nerf_{pose_source}"
     if run.exists():
         shutil.rmtree(run)  # a redone cell trains afresh (no resume from an older protocol's checkpoint)
-    cfg = NerfConfig(preset="cpu", max_minutes=float(settings.nerf_minutes), export_video=False, resume=False)
+    cfg = NerfConfig(preset="cpu", max_minutes=float(settings.nerf_minutes), max_iters=settings.nerf_iters,
+                     export_video=False, resume=False)
     quiet = Console(file=io.StringIO(), force_terminal=False, width=120)
     metrics = reconstruct(ds, cfg, run, console=quiet, lpips_net=None)
     ply = run / "point_cloud.ply"

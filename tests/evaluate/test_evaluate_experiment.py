@@ -208,10 +208,12 @@ def test_seed_option_runs_the_grid_on_another_lab_sample(monkeypatch, tmp_path) 
 @pytest.mark.slow
 def test_nerf_non_rt_cell_scores_the_nerf_cloud(quick_run, tmp_path) -> None:
     """``cells.nonrt = "nerf"`` (paper-nerf.toml): the non-RT row of a cell is our NeRF's exported
-    cloud, trained half a minute on one core on the quick pool's 16 static images (shared with
-    the quick grid through ``--pools``). On this machine that gave 237 steps and 1 238 points with
-    accuracy 0.83 at 2 cm after the cell's alignment; a NeRF that learnt nothing (fog, or an
-    empty export) scores below 0.3, so 0.5 separates the two."""
+    cloud, trained 250 steps (``nerf_iters``; at most 2 minutes) on one core on the quick pool's 16
+    static images (shared with the quick grid through ``--pools``). Time-boxed runs of 237–265
+    steps gave 953–1 238 points with accuracy 0.83–0.87 at 2 cm after the cell's alignment, and
+    one gave 62 points inside the suite (a step count the time box did not fix; hence the step
+    budget). A NeRF that learnt nothing (fog, or an empty export) scores below 0.3 at 2 cm, so 0.5
+    separates the two; 200 points is a fifth of what 250 steps export."""
     out, _, _ = quick_run
     nerf_toml = PAPER.parent / "paper-nerf.toml"
     dst = tmp_path / "nerf"
@@ -220,9 +222,10 @@ def test_nerf_non_rt_cell_scores_the_nerf_cloud(quick_run, tmp_path) -> None:
     rows = {r["phase"]: r for r in csv.DictReader((dst / "results.csv").open())}
     assert set(rows) == {"near-rt", "non-rt"}
     nerf = rows["non-rt"]
-    assert nerf["status"] == "ok" and int(nerf["nerf_steps"]) > 50, nerf
+    brief = {k: nerf[k] for k in ("status", "nerf_steps", "nerf_s", "points", "accuracy_0.02", "completeness_0.02")}
+    assert nerf["status"] == "ok" and int(nerf["nerf_steps"]) == 250, brief
     assert int(nerf["posed"]) == int(nerf["images"]) == 16
-    assert int(nerf["points"]) >= 200 and float(nerf["accuracy_0.02"]) >= 0.5, nerf
+    assert int(nerf["points"]) >= 200 and float(nerf["accuracy_0.02"]) >= 0.5, brief
     assert rows["near-rt"]["nerf_steps"] == ""  # the near-RT row is the SfM cloud, no NeRF
 
 
