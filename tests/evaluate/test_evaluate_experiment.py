@@ -213,8 +213,9 @@ def test_nerf_non_rt_cell_scores_the_nerf_cloud(quick_run, tmp_path) -> None:
     only their Loco UAV pose (SfM registers 4), so after 250 steps the field is barely opaque and
     the export's size swings between runs (62–1 238 points in five runs on this machine) while its
     points stay on the object (accuracy at 2 cm 0.68–0.87 after the cell's alignment). A NeRF that
-    learnt nothing exports fog or nothing (below 0.3 at 2 cm, or too few points to score), so the
-    test asks for a scored cloud of ≥ 50 points with accuracy ≥ 0.5 at 2 cm."""
+    learnt nothing exports no opaque pixel (too few points to score) or fog filling its box, most
+    of it off the surface; the test asks for a scored cloud of ≥ 50 points with accuracy ≥ 0.5 at
+    2 cm."""
     out, _, _ = quick_run
     nerf_toml = PAPER.parent / "paper-nerf.toml"
     dst = tmp_path / "nerf"
