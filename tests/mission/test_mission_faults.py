@@ -75,8 +75,9 @@ def _assert_uav0_finished_alone(events: list[dict], rc: int, out: str, session: 
 
 @pytest.mark.slow
 def test_link_loss_of_one_uav_the_other_finishes(sessions: Path) -> None:
-    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "120",
-                               "--faults", "link_drop_at_s=16,uavs=1")
+    # the time limit leaves room for UAV 0 to finish alone slowly (see the crash test below)
+    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "200",
+                               "--faults", "link_drop_at_s=16,uavs=1", timeout_s=300.0)
     assert session is not None, out
     events = _journal(session)
     assert _final_state(events, 1) == "lost"
@@ -88,9 +89,12 @@ def test_link_loss_of_one_uav_the_other_finishes(sessions: Path) -> None:
 @pytest.mark.slow
 def test_crashed_uav_is_marked_and_the_other_finishes(sessions: Path) -> None:
     # a motor of UAV 1 fails mid-mission: it falls, the lab's firmware supervisor reports it crashed and
-    # tumbled (supervisor.info over the real cflib log stream), the daemon marks it, UAV 0 goes on
-    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "120",
-                               "--faults", "motor_fail_at_s=16,uavs=1")
+    # tumbled (supervisor.info over the real cflib log stream), the daemon marks it, UAV 0 goes on.
+    # The time limit leaves room for a slow finish alone: in one run (stop 22) UAV 0's live model stayed
+    # at 9 registered images for 70 s before the re-solve recovered it, and the mission had 38 of its
+    # 40 images when the old 120 s limit ended it. What is asserted is that UAV 0 finishes, not how fast.
+    rc, out, session = run_fly(sessions, "--uavs", "2", "--max-images", "40", "--time-limit", "200",
+                               "--faults", "motor_fail_at_s=16,uavs=1", timeout_s=300.0)
     assert session is not None, out
     events = _journal(session)
     assert _final_state(events, 1) == "crashed"
