@@ -57,6 +57,7 @@ def write_cell_dataset(pool: Pool, images: list[PoolImage], poses: dict[str, np.
     cloud — bounding-sphere radius, min/max corners) and ``pose_source`` (not ``exact``: the NeRF
     refines the poses, as on a session).
     """
+    from n3dr.fusion.export import camera_fields
     from n3dr.geometry import opencv_to_opengl
     from n3dr.session import atomic_write_json
 
@@ -75,9 +76,7 @@ def write_cell_dataset(pool: Pool, images: list[PoolImage], poses: dict[str, np.
         path = (pool.session / "images" / im.key).resolve()
         frames.append({
             "file_path": str(path),
-            "transform_matrix": opencv_to_opengl(np.asarray(T, float)).tolist(),
-            "fl_x": cam.fx, "fl_y": cam.fy, "cx": cam.cx, "cy": cam.cy, "w": cam.width, "h": cam.height,
-            "k1": cam.dist[0], "k2": cam.dist[1], "p1": cam.dist[2], "p2": cam.dist[3], "uav": im.uav,
+            "transform_matrix": opencv_to_opengl(np.asarray(T, float)).tolist(), **camera_fields(cam), "uav": im.uav,
         })
     if len(frames) < 2:
         raise InputError(f"only {len(frames)} of {len(images)} chosen images have a pose: nothing to train a NeRF on")

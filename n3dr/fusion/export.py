@@ -33,6 +33,12 @@ def n3dr_block(result: FusionResult) -> dict:
     }
 
 
+def camera_fields(c) -> dict:
+    """A frame's intrinsics in transforms.json keys (``fl_x, fl_y, cx, cy, w, h, k1, k2, p1, p2``)."""
+    return {"fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy, "w": c.width, "h": c.height,
+            "k1": c.dist[0], "k2": c.dist[1], "p1": c.dist[2], "p2": c.dist[3]}
+
+
 def link_name(f: FusedFrame) -> str:
     """``uav<k>_<stem><suffix>``: a unique basename per frame."""
     p = Path(f.file)
@@ -84,9 +90,7 @@ def write_transforms(result: FusionResult, path: str | Path, *, frames: Sequence
         c = f.camera
         fr = {
             "file_path": Path(os.path.relpath(link, path.parent)).as_posix(),
-            "transform_matrix": opencv_to_opengl(T).tolist(),
-            "fl_x": c.fx, "fl_y": c.fy, "cx": c.cx, "cy": c.cy, "w": c.width, "h": c.height,
-            "k1": c.dist[0], "k2": c.dist[1], "p1": c.dist[2], "p2": c.dist[3],
+            "transform_matrix": opencv_to_opengl(T).tolist(), **camera_fields(c),
             "pose_source": f.source, "uav": f.uav, "registered": f.registered, "session_file": f.file,
         }
         if f.residual_m is not None:
