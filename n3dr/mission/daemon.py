@@ -115,8 +115,9 @@ class MissionDaemon:
         """UAVs whose run of new images ended (``FrameRecorder.on_run_end``), merged once their last
         stored image is submitted."""
         self._submitting = False
-        self.covered_regions: frozenset[int] = frozenset()
-        """Regions not to capture in: the latest decision has them covered or photographed (f_k ≥ f_min)."""
+        self.covered_cells: frozenset[tuple[int, int]] = frozenset()
+        """(region, ring) cells not to capture in: the latest decision has them covered or photographed
+        (f ≥ f_min); with one ring every cell is (region, 0)."""
         self.capture_positions: list[tuple[float, float, float]] = []
         self.capture_uavs: list[int] = []
         """The UAV of each capture position (the arc rule's rings)."""
@@ -164,11 +165,18 @@ class MissionDaemon:
     def region_of(self, position_m: tuple[float, float, float]) -> int:
         return section_of(position_m, self.geom.center_m, self.geom.regions, self.geom.offset_rad)
 
+    def ring_of(self, position_m: tuple[float, float, float]) -> int:
+        """The ring of the orbit plan nearest a position's height (any UAV's Δz; 0 with one ring)."""
+        g = self.geom
+        if g.n_rings == 1:
+            return 0
+        return min(range(g.n_rings), key=lambda j: min(abs(position_m[2] - g.cell_altitude_m(i, j)) for i in range(len(self.uavs))))
+
     def _in_covered_region(self, position_m: tuple[float, float, float]) -> bool:
         """Skip a scan frame here (``mission.flight.capture_in_covered_regions`` off): its region is covered
         — unless no UAV stored an image for 3 s (every UAV waiting in a covered region: without new
         images no merge, so no new plan, would come)."""
-        if not self.covered_regions or self.region_of(position_m) not in self.covered_regions:
+        if not self.covered_cells or (self.region_of(position_m), self.ring_of(position_m)) not in self.covered_cells:
             return False
         return not self.recorder.stalled()
 
@@ -413,15 +421,20 @@ class MissionDaemon:
                    "scores": [round(r.score, 4) for r in d.regions], "taus": [r.tau for r in d.regions],
                    "seen": [None if r.seen is None else round(r.seen, 3) for r in d.regions],
                    "plans": [{"uav": p.uav, "region": p.region, "goal_m": [round(v, 3) for v in p.position_m],
-                              "yaw_rad": round(p.yaw_rad, 3)} for p in d.plans],
+                              "yaw_rad": round(p.yaw_rad, 3), **({"ring": p.ring} if d.n_rings > 1 else {})} for p in d.plans],
                    "planning_s": round(time.monotonic() - t0, 3), "loop_latency_s": round(lat, 3)}
             self.decisions.append(rec)
             self.session.journal_event("coverage_decision", **rec)
             self.event(f"coverage: S={rec['scores']} τ={rec['taus']} seen={rec['seen']} → " +
-                       ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" for p in d.plans)))
+                       ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" + (f"/ring{p.ring}" if d.n_rings > 1 else "")
+                                                                 for p in d.plans)))
             if self.policy == "static":
                 continue  # the static orbit flies on; the scores are recorded for comparison only
-            self.covered_regions = frozenset(r.index for r in d.regions if r.tau is not None and (r.covered or r.photographed))
+            if d.cells:  # several rings: per (region, ring) cell
+                taus = {r.index for r in d.regions if r.tau is not None}
+                self.covered_cells = frozenset((c.region, c.ring) for c in d.cells if c.region in taus and (c.covered or c.photographed))
+            else:
+                self.covered_cells = frozenset((r.index, 0) for r in d.regions if r.tau is not None and (r.covered or r.photographed))
             if d.terminate:
                 self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
                 continue

@@ -4,7 +4,9 @@
   each ring of the orbit plan (lowest first, UAV i at +i·Δz), yaw locked on the object centre.
 * :class:`DynamicScan` — the closed loop: each :class:`~n3dr.planning.policies.UavPlan` (go-to path
   along the orbit to the region, then its slow orbit) replaces the previous one at once; while no
-  plan is new the UAV slow-orbits inside its current region (paper Section III-A).
+  plan is new the UAV slow-orbits inside its current region (paper Section III-A). With several
+  rings a plan's first go-to climbs or descends to its ring (``UavPlan.ring``), and the slow orbit
+  stays on it.
 """
 
 from __future__ import annotations
@@ -70,7 +72,8 @@ class DynamicScan:
         g = self.geom
         pos = np.asarray(pilot.position() or (0.0, 0.0, pilot.s.altitude_m))
         az = orbit_azimuth(pos, g)
-        z = pilot.s.altitude_m
+        cur = self.current[pilot.index]
+        z = pilot.s.altitude_m if cur is None else float(cur.position_m[2])  # the ring it flies now
         amp = slow_orbit_amplitude(g, [az], [z], self.limits)[0]
         return slow_orbit_waypoints(g, az, amp, z, self.centroid, self.limits)
 
@@ -83,8 +86,9 @@ class DynamicScan:
                 hold = self._local_slow_orbit(pilot)
             else:
                 self.current[i] = plan
-                self.journal.journal_event("waypoint", uav=i, region=plan.region, position_m=[round(v, 3) for v in plan.position_m],
-                                           yaw_rad=round(plan.yaw_rad, 3), segments=len(plan.path), duration_s=round(plan.duration_s, 2))
+                self.journal.journal_event("waypoint", uav=i, region=plan.region, ring=getattr(plan, "ring", 0),
+                                           position_m=[round(v, 3) for v in plan.position_m], yaw_rad=round(plan.yaw_rad, 3),
+                                           segments=len(plan.path), duration_s=round(plan.duration_s, 2))
                 preempted = False
                 for wp in plan.path:
                     if await pilot.go_to((*wp.position_m, wp.yaw_rad), max(wp.duration_s, 0.1), wake_on=ev):

@@ -17,6 +17,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -60,6 +61,8 @@ class SafePlan:
     min_separation_m: float
     max_speed_mps: float
     max_yaw_rate_radps: float
+    rings: tuple[int, ...] = ()
+    """The ring of the orbit plan each UAV flies to (empty: ring 0 for all)."""
 
 
 def current_region(state: UavState, geom: OrbitGeometry) -> int:
@@ -67,11 +70,13 @@ def current_region(state: UavState, geom: OrbitGeometry) -> int:
     return int(region_of_azimuth(orbit_azimuth(np.asarray(state.position_m), geom), geom.regions, geom.offset_rad))
 
 
-def travel_m(state: UavState, k: int, geom: OrbitGeometry) -> float:
-    """Distance (m) flown to region ``k``: onto the orbit, then the shorter way along the arc."""
+def travel_m(state: UavState, k: int, geom: OrbitGeometry, ring: int | None = None) -> float:
+    """Distance (m) flown to region ``k``: onto the orbit (on ring ``ring``: up or down to it; None:
+    the UAV's first altitude), then the shorter way along the arc."""
     p = np.asarray(state.position_m, dtype=float)
     a0 = orbit_azimuth(p, geom)
-    entry = geom.orbit_point(a0, geom.uav_altitude_m(state.uav))
+    z = geom.uav_altitude_m(state.uav) if ring is None else geom.cell_altitude_m(state.uav, ring)
+    entry = geom.orbit_point(a0, z)
     a1 = float(geom.region_center_azimuth(k))
     arc = min(abs(arc_delta(a0, a1, +1)), abs(arc_delta(a0, a1, -1))) * geom.radius_m
     return float(np.linalg.norm(entry - p)) + arc
@@ -96,16 +101,22 @@ def _separation_ok(d: np.ndarray, sep: float) -> bool:
 
 
 def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits,
-               holds: np.ndarray | None = None) -> SafePlan | None:
+               holds: np.ndarray | None = None, rings: tuple[int, ...] | None = None) -> SafePlan | None:
     """The shortest safe plan that sends UAV ``states[i]`` to region ``regions[i]``, or None.
 
     Each UAV holds (and slow-orbits) at its region's centre, or at ``holds[i, k]`` ((U, R)
-    azimuth, rad, UAV ``states[i]``) where that is finite (the middle of the region's largest hole
-    between captures)."""
+    azimuth, rad, UAV ``states[i]``; (U, R, J) with ``rings``: ``holds[i, k, rings[i]]``) where that
+    is finite (the middle of the region's largest hole between captures). With ``rings`` UAV
+    ``states[i]`` flies to ring ``rings[i]`` of the orbit plan (its first move climbs or descends
+    to it at its own azimuth); without, every UAV stays at its first altitude."""
     u = len(states)
-    hold = [float(holds[i, k]) if holds is not None and np.isfinite(holds[i, k]) else float(geom.region_center_azimuth(k))
-            for i, k in enumerate(regions)]
-    zs = [geom.uav_altitude_m(s.uav) for s in states]
+
+    def hold_at(i: int, k: int) -> float:
+        h = np.nan if holds is None else (holds[i, k] if rings is None else holds[i, k, rings[i]])
+        return float(h) if np.isfinite(h) else float(geom.region_center_azimuth(k))
+
+    hold = [hold_at(i, k) for i, k in enumerate(regions)]
+    zs = [geom.uav_altitude_m(s.uav) if rings is None else geom.cell_altitude_m(s.uav, rings[i]) for i, s in enumerate(states)]
     amps = slow_orbit_amplitude(geom, hold, zs, limits)
     timings: list[tuple[int, ...] | None] = [None] + list(itertools.permutations(range(u))) if u > 1 else [None]
     best: tuple[tuple[float, float, int], SafePlan] | None = None
@@ -145,14 +156,18 @@ def plan_paths(states: list[UavState], regions: tuple[int, ...], geom: OrbitGeom
                 slow = tuple(tuple(slow_orbit_waypoints(geom, hold[i], amps[i], zs[i], centroid_m, limits)) for i in range(u))
                 best = (
                     key,
-                    SafePlan(tuple(regions), tuple(trajs), slow, float(d.min()) if u > 1 else float("inf"), v_max, w_max),
+                    SafePlan(tuple(regions), tuple(trajs), slow, float(d.min()) if u > 1 else float("inf"), v_max, w_max,
+                             tuple(rings) if rings is not None else ()),
                 )
     return best[1] if best else None
 
 
-def assign(states: list[UavState], candidates: Iterable[tuple[int, ...]], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits,
+def assign(states: list[UavState], candidates: Iterable[tuple[Any, ...]], geom: OrbitGeometry, centroid_m: np.ndarray, limits: Limits,
            max_candidates: int = 400, holds: np.ndarray | None = None) -> SafePlan:
     """The first candidate assignment (in the given order) that has a safe plan (``holds``: :func:`plan_paths`).
+
+    A candidate is a tuple of regions (one per UAV, every UAV at its first altitude) or of
+    ``(region, ring)`` cells (:func:`ranked_cells`; ``holds`` then (U, R, J)); regions are distinct.
 
     Raises :class:`PlanningError` when none of the first ``max_candidates`` has one (e.g. the
     orbit is outside the geofence, or too small for the separation).
@@ -160,9 +175,13 @@ def assign(states: list[UavState], candidates: Iterable[tuple[int, ...]], geom: 
     for n, cand in enumerate(candidates):
         if n >= max_candidates:
             break
-        if len(set(cand)) != len(cand):
+        if cand and isinstance(cand[0], tuple):  # (region, ring) cells
+            regions, rings = tuple(int(c[0]) for c in cand), tuple(int(c[1]) for c in cand)
+        else:
+            regions, rings = tuple(int(c) for c in cand), None
+        if len(set(regions)) != len(regions):
             continue
-        plan = plan_paths(states, tuple(int(c) for c in cand), geom, centroid_m, limits, holds)
+        plan = plan_paths(states, regions, geom, centroid_m, limits, holds, rings)
         if plan is not None:
             return plan
     fence_ok = all(
@@ -195,3 +214,21 @@ def ranked_tuples(priority: np.ndarray, states: list[UavState], geom: OrbitGeome
     trav = {(i, k): travel_m(s, k, geom) for i, s in enumerate(states) for k in range(r)}
     return sorted(tuples, key=lambda t: (sorted(float(pr[i, k]) for i, k in enumerate(t)),
                                          round(sum(trav[(i, k)] for i, k in enumerate(t)), 9), t))
+
+
+def ranked_cells(priority: np.ndarray, states: list[UavState], geom: OrbitGeometry) -> list[tuple[tuple[int, int], ...]]:
+    """Ordered ``(region, ring)`` cell tuples for an orbit plan with J rings, best first.
+
+    ``priority`` (U, R, J) ranks each UAV in each cell (lower is more urgent). Every UAV gets a
+    distinct region (two UAVs never share an azimuth sector, whatever their rings: the upper one's
+    downwash and the lower one's view); the rings are free. Ordered as :func:`ranked_tuples`: by the
+    sorted priorities, then the total travel (climbs and descents to the rings included), then
+    lexicographically.
+    """
+    pr = np.asarray(priority, dtype=float)
+    u, r, rings = pr.shape
+    trav = {(i, k, j): travel_m(s, k, geom, j) for i, s in enumerate(states) for k in range(r) for j in range(rings)}
+    tuples = [tuple(zip(ks, js, strict=True)) for ks in itertools.permutations(range(r), u)
+              for js in itertools.product(range(rings), repeat=u)]
+    return sorted(tuples, key=lambda t: (sorted(float(pr[i, k, j]) for i, (k, j) in enumerate(t)),
+                                         round(sum(trav[(i, k, j)] for i, (k, j) in enumerate(t)), 9), t))

@@ -82,6 +82,9 @@ class OrbitGeometry:
     ring_altitudes_m: tuple[float, ...] = ()
     """Altitudes of every ring of the orbit (empty: one ring at ``altitude_m``); the visibility
     rule samples each region's arc on all of them."""
+    camera_pitch_down_rad: float = 0.0
+    """The camera's tilt below the horizon: with several rings, a hull sample belongs to the ring
+    whose camera has it nearest the optical axis (:func:`~n3dr.planning.view_coverage.sample_rings`)."""
 
     @property
     def rings_m(self) -> tuple[float, ...]:
@@ -110,6 +113,22 @@ class OrbitGeometry:
     def uav_altitude_m(self, i: int) -> float:
         """Altitude of UAV ``i``: the base altitude plus i·Δz."""
         return self.altitude_m + i * self.delta_z_m
+
+    @property
+    def n_rings(self) -> int:
+        """Rings of the orbit plan (1–3)."""
+        return len(self.rings_m)
+
+    def cell_altitude_m(self, i: int, ring: int = 0) -> float:
+        """Altitude of UAV ``i`` on ring ``ring``: that ring's altitude plus i·Δz
+        (:meth:`~n3dr.planning.orbit.OrbitPlan.altitude_m`)."""
+        return float(self.rings_m[ring]) + i * self.delta_z_m
+
+    def ring_of_altitude(self, i: int, z_m: float) -> int:
+        """The ring of UAV ``i`` nearest the height ``z_m`` (0 with one ring)."""
+        if self.n_rings == 1:
+            return 0
+        return int(np.argmin([abs(z_m - self.cell_altitude_m(i, j)) for j in range(self.n_rings)]))
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ from n3dr.planning.assignment import (
     assign,
     current_region,
     plan_paths,
+    ranked_cells,
     ranked_tuples,
     travel_m,
 )
@@ -51,10 +52,12 @@ from n3dr.planning.coverage import (
 )
 from n3dr.planning.direction_coverage import direction_coverage, well_triangulated
 from n3dr.planning.errors import PlanningError
+from n3dr.planning.rings import CellScore, least_flown_rings, ring_cells
 from n3dr.planning.view_coverage import (
     ViewCoverage,
     arc_coverage,
     arc_hold_azimuths,
+    capture_rings,
     hull_view_coverage,
     ring_of,
 )
@@ -133,6 +136,7 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         offset_rad=p.region_offset_rad,
         centroid_m=centroid,
         ring_altitudes_m=tuple(float(a) for a in orbit.ring_altitudes_m),
+        camera_pitch_down_rad=float(m.camera.mount_pitch_down_rad),
     )
     box = orbit.object_box_m()
     obj_box = None if box is None else (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
@@ -216,6 +220,8 @@ class UavPlan:
     slow_orbit: tuple[Waypoint, ...]
     length_m: float
     duration_s: float
+    ring: int = 0
+    """The ring of the orbit plan the UAV flies to (``position_m`` is at its altitude, Δz included)."""
 
 
 @dataclass(frozen=True)
@@ -231,6 +237,9 @@ class CoverageDecision:
     min_separation_m: float | None = None
     iteration: int | None = None
     threshold: float | None = None
+    cells: tuple[CellScore, ...] = ()
+    """With an orbit plan of several rings: every (ring, region) cell (:mod:`~n3dr.planning.rings`)."""
+    n_rings: int = 1
 
     def to_json(self) -> dict:
         """The ``n3dr plan --json`` object (rounded so that output is stable)."""
@@ -241,7 +250,8 @@ class CoverageDecision:
             ],
             "terminate": bool(self.terminate),
             "waypoints": [
-                {"uav": p.uav, "region": p.region, "position": [round(v, 6) for v in p.position_m], "yaw_rad": round(p.yaw_rad, 6)}
+                {"uav": p.uav, "region": p.region, "position": [round(v, 6) for v in p.position_m], "yaw_rad": round(p.yaw_rad, 6),
+                 **({"ring": p.ring} if self.n_rings > 1 else {})}
                 for p in self.plans
             ],
         }
@@ -263,6 +273,10 @@ class CoverageDecision:
             counts=dict(self.counts),
             min_separation_m=None if self.min_separation_m is None or not np.isfinite(self.min_separation_m) else round(self.min_separation_m, 4),
         )
+        if self.n_rings > 1:
+            rec["cells"] = [{"ring": c.ring, "region": c.region, "seen": None if c.seen is None else round(c.seen, 4),
+                             "arc": None if c.arc is None else round(c.arc, 4), "covered": c.covered,
+                             "photographed": c.photographed} for c in self.cells]
         return rec
 
 
@@ -314,11 +328,13 @@ def region_scores(prep: PreparedCloud, settings: PlannerSettings,
     return S, tau, stats
 
 
-def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInput) -> ViewCoverage | None:
+def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInput,
+                camera_rings: np.ndarray | None = None) -> ViewCoverage | None:
     """f_k of every region (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) on the object's
     box about C_obj (the orbit plan's size, else the cluster's extent, as for the automatic τ), from
     the capture positions of ``inp`` when given, else its registered cameras; None without either
-    or with ``view_min_fraction`` = 0."""
+    or with ``view_min_fraction`` = 0. With ``camera_rings`` (the ring of each of those positions)
+    also f_jk of every (ring, region) cell."""
     cams = _view_cameras(inp)
     if settings.view_min_fraction <= 0 or cams is None or not len(cams):
         return None
@@ -326,7 +342,7 @@ def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInp
     return hull_view_coverage(c, _box_half(prep, settings), c, settings.geom, cams,
                               max_incidence_deg=settings.view_max_incidence_deg,
                               min_cameras=settings.view_min_cameras, own_cameras=settings.view_own_cameras,
-                              min_spread_deg=settings.view_min_spread_deg)
+                              min_spread_deg=settings.view_min_spread_deg, camera_rings=camera_rings)
 
 
 def _hole(arc: np.ndarray) -> np.ndarray:
@@ -389,9 +405,10 @@ def _box_half(prep: PreparedCloud, settings: PlannerSettings) -> np.ndarray:
 
 def _plans(safe: SafePlan, states: list[UavState]) -> tuple[UavPlan, ...]:
     out = []
-    for st, k, tr, slow in zip(states, safe.regions, safe.trajectories, safe.slow_orbits, strict=True):
+    rings = safe.rings or (0,) * len(states)
+    for st, k, tr, slow, j in zip(states, safe.regions, safe.trajectories, safe.slow_orbits, rings, strict=True):
         g = tr.goal
-        out.append(UavPlan(st.uav, int(k), g.position_m, g.yaw_rad, tr.waypoints, slow, tr.length_m, tr.duration_s))
+        out.append(UavPlan(st.uav, int(k), g.position_m, g.yaw_rad, tr.waypoints, slow, tr.length_m, tr.duration_s, int(j)))
     return tuple(out)
 
 
@@ -431,7 +448,8 @@ def decide(
     points, taus, stats = region_scores(prep, settings, inp.camera_centers_m)
     centers = [tuple(float(v) for v in g.orbit_point(float(g.region_center_azimuth(k)), g.altitude_m)) for k in range(g.regions)]
 
-    holds = None  # algorithm1's arc rule: where each UAV holds in each region
+    holds = None  # algorithm1's arc rule: where each UAV holds in each region (each cell with rings)
+    cells = None  # with several rings: the (ring, region) cells (n3dr.planning.rings)
     if policy == "gain":
         good = well_triangulated(
             prep.points_m,
@@ -448,6 +466,19 @@ def decide(
         terminate = bool(scores.min() >= settings.gain_terminate_fraction)
         covered = scores >= settings.gain_terminate_fraction
         seen, photographed, arc = None, np.zeros(g.regions, bool), None
+    elif g.n_rings > 1:  # the view and arc rules per (ring, region) cell
+        scores = points.astype(float)
+        cams = _view_cameras(inp)
+        cam_rings = None if cams is None else capture_rings(cams, g, _view_uavs(inp, len(cams)))
+        view = view_scores(prep, settings, inp, cam_rings)
+        seen = None if view is None else view.fraction
+        ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
+        cells = ring_cells(g, len(states), ratio_s, None if view is None else view.cell_fraction, cams, cam_rings, c,
+                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg)
+        covered, photographed = cells.covered.all(axis=0), cells.photographed.all(axis=0)
+        arc = None if cells.arc is None else cells.arc.min(axis=0)
+        terminate = bool(covered.all())
+        need, holds = cells.need, cells.holds
     else:
         scores = points.astype(float)
         view = view_scores(prep, settings, inp)
@@ -482,9 +513,15 @@ def decide(
                 safe = assign(states, ranked_tuples(np.zeros(g.regions), states, g), g, c, settings.limits)
     elif not terminate:
         if policy == "algorithm1":
-            candidates = ranked_tuples(np.round(need, 9), states, g)
+            candidates: list = (ranked_cells(np.round(need, 9), states, g) if cells is not None
+                                else ranked_tuples(np.round(need, 9), states, g))
         else:
             candidates = _gain_candidates(cov.observable, cov.deficit, states, g, settings.gain_travel_offset_m)
+            if g.n_rings > 1:  # gain has no rings of its own: each region on its least flown ring
+                cams = _view_cameras(inp)
+                cam_rings = None if cams is None else capture_rings(cams, g, _view_uavs(inp, len(cams)))
+                ring = least_flown_rings(g, cams, cam_rings, c)
+                candidates = [tuple((k, int(ring[k])) for k in t) for t in candidates]
         safe = assign(states, candidates, g, c, settings.limits, holds=holds)
 
     is_gain = policy == "gain"
@@ -503,6 +540,8 @@ def decide(
         iteration=inp.iteration,
         threshold=float(settings.gain_terminate_fraction) if is_gain else (
             None if settings.tau_coverage is None else float(settings.tau_coverage)),
+        cells=() if cells is None else cells.scores(),
+        n_rings=g.n_rings,
     )
 
 

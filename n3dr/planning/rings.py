@@ -1,0 +1,127 @@
+"""The (ring, region) cells of an orbit plan with several rings: algorithm1's view and arc rules per cell.
+
+:func:`~n3dr.planning.orbit.plan_orbit` gives a tall object 2–3 rings, each looking at one
+horizontal slab of it. The regions of :mod:`~n3dr.planning.coverage` are azimuth sectors, so with
+one region per sector a UAV that flies only the lowest ring fills every region's view and arc rule
+while the upper slab is seen only obliquely from below (measured on the ``tall`` scene, session 22:
+algorithm1 stopped "covered" after 42 images, all on ring 0, at 83.5 % of the static orbit's
+geometric coverage). With J > 1 rings the view half of the stop rule is therefore kept per cell
+(ring j, region k):
+
+* a camera belongs to the ring of its UAV whose altitude (Δz included) is nearest its height
+  (:func:`~n3dr.planning.view_coverage.capture_rings`); a hull sample to the ring whose camera has
+  it nearest the optical axis (:func:`~n3dr.planning.view_coverage.sample_rings`: the slab it lies
+  in);
+* f_jk: the view rule (≥ ``view_min_cameras`` facing, ≥ ``view_own_cameras`` of them in region k's
+  sector *on ring j*, spread ≥ ``view_min_spread_deg``) on cell (j, k)'s hull samples;
+* a_jk: the arc rule on ring j's captures alone (every UAV together, gap ``view_max_gap_deg``).
+  The per-UAV gap (``view_max_ring_gap_deg``) stays a one-ring rule: there the UAVs' Δz is the only
+  vertical spread of the views, with rings the rings give it (static's images of the tall scene,
+  thinned to every 5th per UAV and ring — 20 images — keep its 0.928 geometric coverage; one ring
+  alone gives 0.72–0.76);
+* S_k (the SfM's points) stays per region, shared by its cells;
+* cell (j, k) is covered when S_k ≥ τ_k, f_jk ≥ f_min and a_jk = 1; region k when all its cells
+  are; the object when every region is. The planner ranks cells like regions (to photograph, then
+  waiting for points, then covered) and sends each UAV to a cell, distinct regions for distinct
+  UAVs (:func:`~n3dr.planning.assignment.ranked_cells`); the plan's first move takes the UAV to the
+  cell's ring at its own azimuth, and the separation check samples that climb like every other
+  segment.
+
+With one ring nothing here is used: :func:`~n3dr.planning.policies.decide` keeps its one-ring rule.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from n3dr.planning.coverage import OrbitGeometry
+from n3dr.planning.view_coverage import arc_coverage, arc_hold_azimuths
+
+
+@dataclass(frozen=True)
+class CellScore:
+    """One (ring, region) cell: f_jk, a_jk and the verdicts (``covered`` includes the region's S_k ≥ τ_k)."""
+
+    ring: int
+    region: int
+    seen: float | None
+    arc: float | None
+    covered: bool
+    photographed: bool
+
+
+@dataclass(frozen=True)
+class RingCells:
+    """Per cell (J, R) the rule's parts, and per UAV and cell (U, R, J) the planner's priority and hold.
+
+    Attributes:
+        seen: f_jk (J, R) or None (view rule off or no captures). arc: a_jk (J, R) or None.
+        covered, photographed: (J, R) bool.
+        need: (U, R, J) priority, lower first (:func:`~n3dr.planning.assignment.ranked_cells`).
+        holds: (U, R, J) hold azimuth (rad; NaN: the region's centre) or None.
+    """
+
+    seen: np.ndarray | None
+    arc: np.ndarray | None
+    covered: np.ndarray
+    photographed: np.ndarray
+    need: np.ndarray
+    holds: np.ndarray | None
+
+    def scores(self) -> tuple[CellScore, ...]:
+        j_n, r_n = self.covered.shape
+        return tuple(CellScore(j, k, None if self.seen is None else float(self.seen[j, k]),
+                               None if self.arc is None else float(self.arc[j, k]),
+                               bool(self.covered[j, k]), bool(self.photographed[j, k]))
+                     for j in range(j_n) for k in range(r_n))
+
+
+def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.ndarray | None,
+               captures_m: np.ndarray | None, capture_ring: np.ndarray | None, centroid_m: np.ndarray, *,
+               view_min_fraction: float, view_max_gap_deg: float) -> RingCells:
+    """The cell rule of the module docstring.
+
+    Args:
+        ratio_s: (R,) S_k / τ_k (inf where τ_k = 0).
+        seen: (J, R) f_jk (:func:`~n3dr.planning.view_coverage.hull_view_coverage` with camera rings)
+            or None (view rule off or no captures: then only S_k counts, as without rings).
+        captures_m, capture_ring: (C, 3) where the images were taken and (C,) their rings (the arc rule).
+    """
+    j_n, r_n = geom.n_rings, geom.regions
+    ratio_s = np.asarray(ratio_s, dtype=float)
+    ratio = np.broadcast_to(ratio_s, (j_n, r_n)).copy()
+    if seen is not None:
+        ratio = np.minimum(ratio, seen / view_min_fraction)
+    arc = holds = None
+    if seen is not None and view_max_gap_deg > 0 and captures_m is not None:
+        cams = np.asarray(captures_m, dtype=float).reshape(-1, 3)
+        ring = np.asarray(capture_ring, dtype=int)
+        arc = np.stack([arc_coverage(cams[ring == j], centroid_m, geom, view_max_gap_deg) for j in range(j_n)])
+        hold_jr = np.stack([arc_hold_azimuths([(cams[ring == j], view_max_gap_deg)], centroid_m, geom) for j in range(j_n)])
+        holds = np.broadcast_to(hold_jr.T[None], (n_uavs, r_n, j_n)).copy()
+        ratio = np.minimum(ratio, np.where(arc >= 1.0 - 1e-9, 1.0, arc))
+    covered = ratio >= 1.0
+    photographed = np.zeros((j_n, r_n), bool) if seen is None else seen >= view_min_fraction
+    if arc is not None:
+        photographed &= arc >= 1.0 - 1e-9
+    # worst first: cells still to photograph (by ratio), then those photographed and waiting for the
+    # SfM's points (flying there adds no image), then the covered ones
+    need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s[None, :], ratio))
+    return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed,
+                     need=np.broadcast_to(need.T[None], (n_uavs, r_n, j_n)).copy(), holds=holds)
+
+
+def least_flown_rings(geom: OrbitGeometry, captures_m: np.ndarray | None, capture_ring: np.ndarray | None,
+                      centroid_m: np.ndarray) -> np.ndarray:
+    """(R,) for each region the ring with the fewest captures in its sector (ties: the lower ring) —
+    the gain policy's ring (its coverage of surface directions has no ring of its own)."""
+    from n3dr.planning.coverage import azimuths, region_of_azimuth
+
+    counts = np.zeros((geom.n_rings, geom.regions), int)
+    if captures_m is not None and len(captures_m):
+        cams = np.asarray(captures_m, dtype=float).reshape(-1, 3)
+        reg = region_of_azimuth(azimuths(cams, centroid_m), geom.regions, geom.offset_rad)
+        np.add.at(counts, (np.asarray(capture_ring, dtype=int), reg), 1)
+    return np.argmin(counts, axis=0)
