@@ -136,6 +136,8 @@ class MissionDaemon:
         """Stored images still waiting for SfM when the mission ended (live SfM behind the camera)."""
         self.decisions: list[dict[str, Any]] = []
         self.loop_latencies_s: list[float] = []
+        self.plans_kept = 0
+        """Decisions whose plan for a UAV was the one it flew already (not re-sent: ``DynamicScan.set_plan``)."""
         self.last_decision: Any = None
         self.events: list[tuple[int, str]] = []
         self.n_events = 0
@@ -439,8 +441,9 @@ class MissionDaemon:
                 self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
                 continue
             for plan in d.plans:
-                if self.pilots[plan.uav].state == PilotState.SCAN:
-                    self.strategy.set_plan(plan.uav, plan)
+                if self.pilots[plan.uav].state == PilotState.SCAN and not self.strategy.set_plan(plan.uav, plan):
+                    self.plans_kept += 1  # the plan it flies already: it goes on with it (no restart)
+                    self.session.journal_event("plan_kept", uav=plan.uav, region=plan.region, iteration=d.iteration)
 
     async def _watchdog(self) -> None:
         m = self.m
@@ -582,6 +585,7 @@ class MissionDaemon:
             "sfm_not_submitted": self.sfm_not_submitted,
             "registered": self.merges[-1]["num_reg"] if self.merges else 0,
             "decisions": len(self.decisions),
+            "plans_kept": self.plans_kept,
             "loop_latency_p50_s": pct(0.5),
             "loop_latency_p95_s": pct(0.95),
             "mocap": None if self.mocap is None else [{"body": b.name, "forwarded": b.forwarded} for b in self.mocap.bodies],

@@ -43,8 +43,18 @@ class StaticOrbit:
                 await pilot.go_to(wp, leg_s)
                 pilot._check_airworthy()
 
-    def set_plan(self, uav: int, plan: Any) -> None:  # the static orbit ignores the planner
-        return None
+    def set_plan(self, uav: int, plan: Any) -> bool:  # the static orbit ignores the planner
+        return False
+
+
+SAME_GOAL_M = 0.02
+"""Two plans with goals this close (same region and ring) are the same plan (:meth:`DynamicScan.set_plan`)."""
+
+
+def same_plan(a: Any, b: Any) -> bool:
+    """Same region, ring and goal within :data:`SAME_GOAL_M`."""
+    return (a.region == b.region and getattr(a, "ring", 0) == getattr(b, "ring", 0)
+            and math.dist(a.position_m, b.position_m) <= SAME_GOAL_M)
 
 
 class DynamicScan:
@@ -57,10 +67,19 @@ class DynamicScan:
         self.events = [asyncio.Event() for _ in range(n_uavs)]
         self.current: list[Any] = [None] * n_uavs
 
-    def set_plan(self, uav: int, plan: Any) -> None:
-        """Newest plan wins: the pilot leaves whatever it flies for it at once."""
+    def set_plan(self, uav: int, plan: Any) -> bool:
+        """Newest plan wins: the pilot leaves whatever it flies for it at once — unless it is the plan
+        the UAV flies already (same region, ring and goal within ``SAME_GOAL_M``, none newer pending):
+        then the UAV goes on with it (returns False). Re-sending it would only restart the same path
+        and cut the slow orbit short at its start: measured in the crashed-UAV fault test, a merge
+        every 3–10 s re-sent UAV 0 the same goal twelve times, and its images alternated between the
+        same two spots of the slow orbit's first half."""
+        cur = self.current[uav]
+        if self.plans[uav] is None and cur is not None and same_plan(cur, plan):
+            return False
         self.plans[uav] = plan
         self.events[uav].set()
+        return True
 
     def _local_slow_orbit(self, pilot: Pilot) -> list[Any]:
         from n3dr.planning.waypoints import (

@@ -160,6 +160,10 @@ class SfmConfig(Section):
         0.34, ge=0.0, le=1.0,
         description="The model counts as broken when fewer of the ingested images are registered (two UAVs starting apart register ~half early on).",
     )
+    resolve_stall_images: int = Field(
+        4, ge=0,
+        description="The model also counts as broken when this many images were added since it last registered one (and since the last re-solve) and none of them registered: a live model that cannot extend (e.g. built from the other UAV's side) is re-solved at once; 0: off.",
+    )
     break_max_prior_error_m: float | Literal["auto"] = Field(
         "auto",
         description="The model counts as broken when the median camera-to-prior distance exceeds this, metres; auto: by the position sources of the images (optitrack 0.05, any other 0.5; n3dr.nearrt.config.BREAK_PRIOR_ERROR_AUTO_M).",

@@ -100,6 +100,9 @@ class ResolveMixin:
         self._resolve_note = ""
         """The outcome of a re-solve that ended since the last merge (for that merge's reason)."""
         self._resolve_adopted = False
+        self._last_reg = 0
+        self._grew_at = 0
+        """Registered images at the last merge, and the images in the database when that number last grew."""
 
     def _broken(self, prior_err: float | None) -> str | None:
         """Why the live model counts as broken (so a from-scratch solve may help), or None.
@@ -110,16 +113,37 @@ class ResolveMixin:
         have grown by half (a model that registered well and then deformed — observed on two
         rings, every camera 12–15 cm off its OptiTrack prior, after a backlog re-solve had
         been spent on the first merge).
+
+        A **stalled** model is broken too: ``resolve_stall_images`` images were added since the
+        registered count last grew and since the last re-solve started, and none of them
+        registered (:meth:`_stalled`). Measured (the crashed-UAV fault test, one UAV left): the
+        re-solve adopted UAV 1's 9 images; UAV 0's images, of the object's other side, could
+        not extend that model, and 9 of 16 … 24 stayed above the ratio (0.34), so the model
+        stayed at 9 registered for 75 s until 9 of 27 fell below it; a from-scratch solve then
+        registered UAV 0's 18.
         """
         n_in = len(self.id_of)
+        stalled = self._stalled(n_in)
         grown_db = self._resolved_at == 0 or n_in >= 1.5 * self._resolved_at
         grown_reg = self._resolved_at == 0 or self._num_reg() >= 1.5 * max(self._resolved_reg, 1)
         if grown_db and n_in >= 12 and self._num_reg() < self.cfg.break_min_registered_ratio * n_in:
             return f"only {self._num_reg()} of {n_in} images registered"
+        if stalled:
+            return (f"stalled: none of the {n_in - max(self._grew_at, self._resolved_at)} images added since the model last "
+                    f"grew registered ({self._num_reg()} of {n_in})")
         limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
         if (grown_db or grown_reg) and prior_err is not None and prior_err > limit:
             return f"median camera-to-prior distance {prior_err:.2f} m > {limit:.2f} m"
         return None
+
+    def _stalled(self, n_in: int) -> bool:
+        """The stall rule of :meth:`_broken` (updates the growth marks; call once per merge)."""
+        reg = self._num_reg()
+        if reg > self._last_reg or reg == 0:
+            self._grew_at = n_in
+        self._last_reg = reg
+        k = self.cfg.resolve_stall_images
+        return k > 0 and reg > 0 and n_in - max(self._grew_at, self._resolved_at) >= k
 
     def _request_resolve(self, reason: str) -> tuple[str, bool]:
         """A merge found the model broken: (the merge's reason, whether a re-solve is to start now)."""

@@ -170,3 +170,54 @@ def test_resolve_job_type_is_picklable() -> None:
 
     job = ResolveJob("db", "root", "out", SfmConfig().model_dump(mode="json"), False, True)
     assert pickle.loads(pickle.dumps(job)) == job
+
+
+class _Counts(resolve.ResolveMixin):
+    """Only the counts :meth:`ResolveMixin._broken` reads: images in the database, registered."""
+
+    def __init__(self, **cfg) -> None:
+        self.cfg = SfmConfig(**cfg)
+        self.id_of: dict[str, int] = {}
+        self.source_of: dict[str, str | None] = {}
+        self.reg = 0
+        self._init_resolve()
+
+    def _num_reg(self) -> int:
+        return self.reg
+
+    def merge_at(self, n_in: int, reg: int) -> str | None:
+        """A merge with ``n_in`` images in the database and ``reg`` registered: the re-solve it asks for."""
+        self.id_of = {f"{i}.png": i for i in range(1, n_in + 1)}
+        self.source_of = dict.fromkeys(self.id_of, "optitrack")
+        self.reg = reg
+        why = self._broken(None)
+        if why is not None:
+            why, started = self._request_resolve(why)
+            assert started
+            self.resolve_running = False  # the re-solve ends before the next merge (kept or adopted: the counts say)
+        return why
+
+
+def test_a_model_that_stops_registering_is_resolved_after_a_few_images_not_after_half_again() -> None:
+    """The crashed-UAV fault test's counts: a re-solve at 15 images adopted UAV 1's 9; every later image
+    (UAV 0's, of the object's other side) failed. The ratio rule (9 < 0.34 · n) fired only at 27
+    images, 75 s later; the stall rule fires at the 4th failing image, and again only after 4 more."""
+    m = _Counts()
+    assert m.cfg.resolve_stall_images == 4
+    assert m.merge_at(15, 5) == "only 5 of 15 images registered; re-solve started"
+    assert [m.merge_at(n, 9) for n in (16, 17, 18, 19)] == [None] * 4  # 9 registered by the re-solve at 16
+    assert m.merge_at(20, 9) == ("stalled: none of the 4 images added since the model last grew registered "
+                                 "(9 of 20); re-solve started")
+    assert [m.merge_at(n, 9) for n in (21, 22, 23)] == [None] * 3  # that re-solve kept the live model
+    assert m.merge_at(24, 9) is not None and m.merge_at(25, 10) is None  # 4 more; then it grows again
+    old = _Counts(resolve_stall_images=0)  # the rule before: the ratio alone
+    assert old.merge_at(15, 5) is not None
+    assert [n for n in range(16, 30) if old.merge_at(n, 9) is not None] == [27]
+
+
+def test_a_growing_model_is_not_stalled_however_many_images_fail() -> None:
+    """Two UAVs starting apart: only one UAV's images register early on (half fail), the model
+    grows with every merge: not stalled. Nothing registered yet: the no-model rule's business."""
+    m = _Counts()
+    assert [m.merge_at(4 + 2 * k, 3 + k) for k in range(20)] == [None] * 20
+    assert [m.merge_at(n, 0) for n in range(1, 12)] == [None] * 11
