@@ -52,6 +52,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     from taskgroup import TaskGroup
 
+RING_CHANGE_TOLERANCE_M = 0.05
+"""Dynamic policies with several rings: frames farther than this below or above the set-point are
+taken on the way to another ring and skipped (``FrameRecorder.ring_change_tolerance_m``)."""
+
+
 class MissionDaemon:
     """Compose links, streams, SfM and the coverage manager; see the module docstring."""
 
@@ -110,6 +115,7 @@ class MissionDaemon:
             capture_latency_s=m.camera.capture_latency_s, center_m=tuple(float(v) for v in self.geom.center_m),
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
             novel_only=self.policy != "static" and f.capture_novel_only, on_run_end=self._on_run_end,
+            ring_change_tolerance_m=RING_CHANGE_TOLERANCE_M if self.policy != "static" and self.orbit.n_rings > 1 else None,
         )
         self._run_ended: set[int] = set()
         """UAVs whose run of new images ended (``FrameRecorder.on_run_end``), merged once their last

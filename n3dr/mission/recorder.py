@@ -5,7 +5,7 @@ arrives at a full queue is *dropped*: counted and journaled (``frame_dropped``) 
 :meth:`FrameRecorder.consume` applies the capture rule to each queued frame: it is *stored* (image
 file, then its ``frames.jsonl`` record with the body pose interpolated at the header's arrival,
 then handed to SfM) or *skipped* for a counted reason (``not_capturing``, ``spacing``, ``budget``,
-``no_pose``, ``covered_region``, ``revisit``), journaled as counts (``frames_skipped``) every few seconds and at the end. So every
+``no_pose``, ``covered_region``, ``revisit``, ``between_rings``), journaled as counts (``frames_skipped``) every few seconds and at the end. So every
 image received is either journaled or counted and journaled with its reason.
 """
 
@@ -71,8 +71,13 @@ class FrameRecorder:
                  on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0,
                  center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25,
                  covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
-                 on_run_end: Callable[[int], None] | None = None) -> None:
+                 on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None) -> None:
         self.session = session
+        self.ring_change_tolerance_m = ring_change_tolerance_m
+        """Dynamic policies on an orbit plan with several rings: a scan frame taken while the UAV's
+        height is farther than this from its set-point's (it climbs or descends to another ring) is
+        skipped (``between_rings``): the planner's rings have no place for it (session 23, tall: 9 of
+        65 images were taken on the way between rings). None: off (one ring, the static orbit)."""
         self.on_run_end = on_run_end
         """Called with the UAV when its run of new images ends: no new image is coming from it for
         now, so its images can merge at once instead of after ``sfm.idle_merge_s`` (measured: an
@@ -228,6 +233,9 @@ class FrameRecorder:
         pos, roll, pitch, yaw = att
         if not forced and self.covered is not None and pilot.state == PilotState.SCAN and self.covered(pos):
             return self._skip_run(uav, "covered_region")
+        if not forced and self.ring_change_tolerance_m is not None and pilot.state == PilotState.SCAN \
+                and pilot.target is not None and abs(pos[2] - pilot.target[2]) > self.ring_change_tolerance_m:
+            return self._skip_run(uav, "between_rings")
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
             return self._skip(uav, "spacing")
         if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
