@@ -143,6 +143,8 @@ class MissionDaemon:
         self.decisions: list[dict[str, Any]] = []
         self.loop_latencies_s: list[float] = []
         self.plans_kept = 0
+        self._sent_at_reg: dict[int, int] = {}
+        """Registered images of the live model when each UAV's current plan was sent."""
         """Decisions whose plan for a UAV was the one it flew already (not re-sent: ``DynamicScan.set_plan``)."""
         self.last_decision: Any = None
         self.events: list[tuple[int, str]] = []
@@ -446,10 +448,17 @@ class MissionDaemon:
             if d.terminate:
                 self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
                 continue
+            reg = self.merges[-1]["num_reg"] if self.merges else 0
             for plan in d.plans:
-                if self.pilots[plan.uav].state == PilotState.SCAN and not self.strategy.set_plan(plan.uav, plan):
-                    self.plans_kept += 1  # the plan it flies already: it goes on with it (no restart)
-                    self.session.journal_event("plan_kept", uav=plan.uav, region=plan.region, iteration=d.iteration)
+                if self.pilots[plan.uav].state != PilotState.SCAN:
+                    continue
+                # the plan it flies already, and the live model has not grown since it was sent: go on with it
+                if self.strategy.set_plan(plan.uav, plan, keep_same=reg <= self._sent_at_reg.get(plan.uav, -1)):
+                    self._sent_at_reg[plan.uav] = reg
+                else:
+                    self.plans_kept += 1
+                    self.session.journal_event("plan_kept", uav=plan.uav, region=plan.region, iteration=d.iteration,
+                                               registered=reg)
 
     async def _watchdog(self) -> None:
         m = self.m

@@ -43,7 +43,7 @@ class StaticOrbit:
                 await pilot.go_to(wp, leg_s)
                 pilot._check_airworthy()
 
-    def set_plan(self, uav: int, plan: Any) -> bool:  # the static orbit ignores the planner
+    def set_plan(self, uav: int, plan: Any, *, keep_same: bool = False) -> bool:  # the static orbit ignores the planner
         return False
 
 
@@ -67,15 +67,16 @@ class DynamicScan:
         self.events = [asyncio.Event() for _ in range(n_uavs)]
         self.current: list[Any] = [None] * n_uavs
 
-    def set_plan(self, uav: int, plan: Any) -> bool:
-        """Newest plan wins: the pilot leaves whatever it flies for it at once — unless it is the plan
-        the UAV flies already (same region, ring and goal within ``SAME_GOAL_M``, none newer pending):
-        then the UAV goes on with it (returns False). Re-sending it would only restart the same path
-        and cut the slow orbit short at its start: measured in the crashed-UAV fault test, a merge
-        every 3–10 s re-sent UAV 0 the same goal twelve times, and its images alternated between the
-        same two spots of the slow orbit's first half."""
+    def set_plan(self, uav: int, plan: Any, *, keep_same: bool = False) -> bool:
+        """Newest plan wins: the pilot leaves whatever it flies for it at once — unless ``keep_same``
+        and it is the plan the UAV flies already (same region, ring and goal within ``SAME_GOAL_M``,
+        none newer pending): then the UAV goes on with it (returns False). The daemon keeps it while
+        the live model has not grown since the plan was sent: re-sending it would only restart the
+        same path and cut the slow orbit short at its start (measured in the crashed-UAV fault test:
+        with the model stuck at 9 registered, a merge every 3–10 s re-sent UAV 0 the same goal twelve
+        times, and its images alternated between the same two spots of the slow orbit's first half)."""
         cur = self.current[uav]
-        if self.plans[uav] is None and cur is not None and same_plan(cur, plan):
+        if keep_same and self.plans[uav] is None and cur is not None and same_plan(cur, plan):
             return False
         self.plans[uav] = plan
         self.events[uav].set()

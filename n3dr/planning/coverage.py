@@ -82,9 +82,6 @@ class OrbitGeometry:
     ring_altitudes_m: tuple[float, ...] = ()
     """Altitudes of every ring of the orbit (empty: one ring at ``altitude_m``); the visibility
     rule samples each region's arc on all of them."""
-    camera_pitch_down_rad: float = 0.0
-    """The camera's tilt below the horizon: with several rings, a hull sample belongs to the ring
-    whose camera has it nearest the optical axis (:func:`~n3dr.planning.view_coverage.sample_rings`)."""
 
     @property
     def rings_m(self) -> tuple[float, ...]:

@@ -136,7 +136,6 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         offset_rad=p.region_offset_rad,
         centroid_m=centroid,
         ring_altitudes_m=tuple(float(a) for a in orbit.ring_altitudes_m),
-        camera_pitch_down_rad=float(m.camera.mount_pitch_down_rad),
     )
     box = orbit.object_box_m()
     obj_box = None if box is None else (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
@@ -328,13 +327,11 @@ def region_scores(prep: PreparedCloud, settings: PlannerSettings,
     return S, tau, stats
 
 
-def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInput,
-                camera_rings: np.ndarray | None = None) -> ViewCoverage | None:
+def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInput) -> ViewCoverage | None:
     """f_k of every region (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) on the object's
     box about C_obj (the orbit plan's size, else the cluster's extent, as for the automatic τ), from
     the capture positions of ``inp`` when given, else its registered cameras; None without either
-    or with ``view_min_fraction`` = 0. With ``camera_rings`` (the ring of each of those positions)
-    also f_jk of every (ring, region) cell."""
+    or with ``view_min_fraction`` = 0."""
     cams = _view_cameras(inp)
     if settings.view_min_fraction <= 0 or cams is None or not len(cams):
         return None
@@ -342,7 +339,7 @@ def view_scores(prep: PreparedCloud, settings: PlannerSettings, inp: CoverageInp
     return hull_view_coverage(c, _box_half(prep, settings), c, settings.geom, cams,
                               max_incidence_deg=settings.view_max_incidence_deg,
                               min_cameras=settings.view_min_cameras, own_cameras=settings.view_own_cameras,
-                              min_spread_deg=settings.view_min_spread_deg, camera_rings=camera_rings)
+                              min_spread_deg=settings.view_min_spread_deg)
 
 
 def _hole(arc: np.ndarray) -> np.ndarray:
@@ -466,14 +463,14 @@ def decide(
         terminate = bool(scores.min() >= settings.gain_terminate_fraction)
         covered = scores >= settings.gain_terminate_fraction
         seen, photographed, arc = None, np.zeros(g.regions, bool), None
-    elif g.n_rings > 1:  # the view and arc rules per (ring, region) cell
+    elif g.n_rings > 1:  # the arc rule per (ring, region) cell
         scores = points.astype(float)
         cams = _view_cameras(inp)
         cam_rings = None if cams is None else capture_rings(cams, g, _view_uavs(inp, len(cams)))
-        view = view_scores(prep, settings, inp, cam_rings)
+        view = view_scores(prep, settings, inp)
         seen = None if view is None else view.fraction
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
-        cells = ring_cells(g, len(states), ratio_s, None if view is None else view.cell_fraction, cams, cam_rings, c,
+        cells = ring_cells(g, len(states), ratio_s, seen, cams, cam_rings, c,
                            view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg)
         covered, photographed = cells.covered.all(axis=0), cells.photographed.all(axis=0)
         arc = None if cells.arc is None else cells.arc.min(axis=0)

@@ -5,22 +5,24 @@ horizontal slab of it. The regions of :mod:`~n3dr.planning.coverage` are azimuth
 one region per sector a UAV that flies only the lowest ring fills every region's view and arc rule
 while the upper slab is seen only obliquely from below (measured on the ``tall`` scene, session 22:
 algorithm1 stopped "covered" after 42 images, all on ring 0, at 83.5 % of the static orbit's
-geometric coverage). With J > 1 rings the view half of the stop rule is therefore kept per cell
+geometric coverage). With J > 1 rings the arc half of the stop rule is therefore kept per cell
 (ring j, region k):
 
-* a camera belongs to the ring of its UAV whose altitude (Δz included) is nearest its height
-  (:func:`~n3dr.planning.view_coverage.capture_rings`); a hull sample to the ring whose camera has
-  it nearest the optical axis (:func:`~n3dr.planning.view_coverage.sample_rings`: the slab it lies
-  in);
-* f_jk: the view rule (≥ ``view_min_cameras`` facing, ≥ ``view_own_cameras`` of them in region k's
-  sector *on ring j*, spread ≥ ``view_min_spread_deg``) on cell (j, k)'s hull samples;
-* a_jk: the arc rule on ring j's captures alone (every UAV together, gap ``view_max_gap_deg``).
-  The per-UAV gap (``view_max_ring_gap_deg``) stays a one-ring rule: there the UAVs' Δz is the only
-  vertical spread of the views, with rings the rings give it (static's images of the tall scene,
-  thinned to every 5th per UAV and ring — 20 images — keep its 0.928 geometric coverage; one ring
-  alone gives 0.72–0.76);
-* S_k (the SfM's points) stays per region, shared by its cells;
-* cell (j, k) is covered when S_k ≥ τ_k, f_jk ≥ f_min and a_jk = 1; region k when all its cells
+* a capture belongs to the ring of its UAV whose altitude (Δz included) is nearest its height
+  (:func:`~n3dr.planning.view_coverage.capture_rings`);
+* a_jk: the arc rule on ring j's captures alone (every UAV together, gap ``view_max_gap_deg``), so
+  every ring has to be flown along every region's arc without a hole above 24°. The per-UAV gap
+  (``view_max_ring_gap_deg``) stays a one-ring rule: there the UAVs' Δz is the only vertical spread
+  of the views, with rings the rings give it (static's images of the tall scene, thinned to every
+  5th per UAV and ring — 20 images — keep its 0.928 geometric coverage; one ring alone gives
+  0.72–0.76);
+* S_k (the SfM's points) and f_k (the view rule on the region's hull, every camera of its sector
+  whatever its ring) stay per region, shared by its cells. (A view rule per cell — own cameras on
+  the cell's ring, hull samples by the ring that views them best — was tried first: the top ring
+  that :func:`~n3dr.planning.orbit.plan_orbit` adds above a one-ring object, flown half a turn per
+  UAV, has too few own cameras per sector, so a complete static capture of the printed block did
+  not read as covered and the dynamic mission never terminated.)
+* cell (j, k) is covered when S_k ≥ τ_k, f_k ≥ f_min and a_jk = 1; region k when all its cells
   are; the object when every region is. The planner ranks cells like regions (to photograph, then
   waiting for points, then covered) and sends each UAV to a cell, distinct regions for distinct
   UAVs (:func:`~n3dr.planning.assignment.ranked_cells`); the plan's first move takes the UAV to the
@@ -42,7 +44,7 @@ from n3dr.planning.view_coverage import arc_coverage, arc_hold_azimuths
 
 @dataclass(frozen=True)
 class CellScore:
-    """One (ring, region) cell: f_jk, a_jk and the verdicts (``covered`` includes the region's S_k ≥ τ_k)."""
+    """One (ring, region) cell: its region's f_k, a_jk and the verdicts (``covered`` includes the region's S_k ≥ τ_k)."""
 
     ring: int
     region: int
@@ -57,7 +59,7 @@ class RingCells:
     """Per cell (J, R) the rule's parts, and per UAV and cell (U, R, J) the planner's priority and hold.
 
     Attributes:
-        seen: f_jk (J, R) or None (view rule off or no captures). arc: a_jk (J, R) or None.
+        seen: f_k of each cell's region (J, R) or None (view rule off or no captures). arc: a_jk (J, R) or None.
         covered, photographed: (J, R) bool.
         need: (U, R, J) priority, lower first (:func:`~n3dr.planning.assignment.ranked_cells`).
         holds: (U, R, J) hold azimuth (rad; NaN: the region's centre) or None.
@@ -85,14 +87,15 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
 
     Args:
         ratio_s: (R,) S_k / τ_k (inf where τ_k = 0).
-        seen: (J, R) f_jk (:func:`~n3dr.planning.view_coverage.hull_view_coverage` with camera rings)
-            or None (view rule off or no captures: then only S_k counts, as without rings).
+        seen: (R,) f_k (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) or None (view rule
+            off or no captures: then only S_k counts, as without rings).
         captures_m, capture_ring: (C, 3) where the images were taken and (C,) their rings (the arc rule).
     """
     j_n, r_n = geom.n_rings, geom.regions
     ratio_s = np.asarray(ratio_s, dtype=float)
     ratio = np.broadcast_to(ratio_s, (j_n, r_n)).copy()
     if seen is not None:
+        seen = np.broadcast_to(np.asarray(seen, dtype=float), (j_n, r_n)).copy()
         ratio = np.minimum(ratio, seen / view_min_fraction)
     arc = holds = None
     if seen is not None and view_max_gap_deg > 0 and captures_m is not None:

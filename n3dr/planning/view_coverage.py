@@ -60,6 +60,14 @@ from n3dr.planning.coverage import (
     visibility,
 )
 
+ARC_SLACK_DEG = 1.5
+"""A gap between capture azimuths up to this much wider than the arc rule's allows still counts as
+closed. The novel-view capture rule skips frames within ``capture_spacing_deg`` (16°) of the UAV's
+own images, so a hole just over the per-UAV gap (32° = 2 × 16°) has a window of (gap − 32°) where a
+frame may be stored — narrower than one frame step of the slow orbit (8 cm/s at 5 fps: 1.4° on the
+0.66 m orbit). Measured (session 23, printed, seed 0, budget 100): a 32.25° hole in region 1 was
+never filled; algorithm1 waited there from 57 s to the 150 s time limit, 18 images more."""
+
 
 @dataclass(frozen=True)
 class ViewCoverage:
@@ -73,9 +81,6 @@ class ViewCoverage:
     fraction: np.ndarray
     samples: np.ndarray
     seen: np.ndarray
-    cell_fraction: np.ndarray | None = None
-    """(J, R) f of every (ring, region) cell of an orbit plan with J rings (1 where a cell has no
-    samples); None when the camera rings were not given."""
 
 
 def ray_spread_deg(rays: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -121,30 +126,6 @@ def seen_mask(points_m: np.ndarray, normals: np.ndarray, own_region: np.ndarray,
     return out
 
 
-def sample_rings(points_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry) -> np.ndarray:
-    """(N,) the ring of the orbit plan each surface point (N, 3) belongs to: the ring whose camera, on
-    the orbit at the point's azimuth and facing the object's axis (tilted down by
-    ``geom.camera_pitch_down_rad``), has the point nearest its optical axis. For the rings of
-    :func:`~n3dr.planning.orbit.plan_orbit` (each looks at one horizontal slab of the object) that is
-    the slab the point lies in; a ring above the object takes its top. All 0 with one ring."""
-    p = np.asarray(points_m, dtype=float).reshape(-1, 3)
-    if geom.n_rings == 1 or not len(p):
-        return np.zeros(len(p), dtype=int)
-    c = np.asarray(centroid_m, dtype=float)
-    az = azimuths(p, c)
-    o = np.asarray(geom.center_m, dtype=float)
-    inward = -np.stack([np.cos(az), np.sin(az)], axis=1)  # horizontal view direction towards the axis
-    pitch = geom.camera_pitch_down_rad
-    axis = np.concatenate([inward * np.cos(pitch), np.full((len(p), 1), -np.sin(pitch))], axis=1)
-    ang = np.empty((geom.n_rings, len(p)))
-    for j, z in enumerate(geom.rings_m):
-        cam = np.stack([o[0] + geom.radius_m * np.cos(az), o[1] + geom.radius_m * np.sin(az), np.full(len(p), z)], axis=1)
-        v = p - cam
-        v /= np.linalg.norm(v, axis=1, keepdims=True) + 1e-12
-        ang[j] = -np.einsum("ij,ij->i", v, axis)  # smaller: nearer the optical axis
-    return np.argmin(ang, axis=0)
-
-
 def capture_rings(capture_centers_m: np.ndarray, geom: OrbitGeometry, uavs: np.ndarray | None = None) -> np.ndarray:
     """(C,) the ring of the orbit plan each capture position (C, 3) was taken on: the ring of its UAV
     (``uavs`` (C,)) whose altitude (Δz included) is nearest its height; without the UAVs a 1-D k-means
@@ -160,18 +141,11 @@ def capture_rings(capture_centers_m: np.ndarray, geom: OrbitGeometry, uavs: np.n
 
 def hull_view_coverage(box_center_m: np.ndarray, half_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry,
                        camera_centers_m: np.ndarray, *, max_incidence_deg: float, min_cameras: int, own_cameras: int,
-                       min_spread_deg: float, spacing_m: float = 0.015, max_points: int = 4000,
-                       camera_rings: np.ndarray | None = None) -> ViewCoverage:
+                       min_spread_deg: float, spacing_m: float = 0.015, max_points: int = 4000) -> ViewCoverage:
     """f_k of every region on the box hull ``box_center_m ± half_m`` (module docstring).
 
     ``max_incidence_deg`` bounds both which hull samples region k's arc can see (the denominator)
     and which cameras count as having seen one, so f_k = 1 is reachable by flying the arc.
-
-    With ``camera_rings`` ((M,) the ring of each camera, :func:`capture_rings`) the view rule is kept
-    per (ring, region) cell: a sample belongs to the ring that views it best (:func:`sample_rings`),
-    its own cameras are those in its region's sector *and* on its ring, and ``cell_fraction`` (J, R)
-    is filled; ``fraction`` is then the region's seen fraction over all its cells. With one ring this
-    is the rule without rings.
     """
     c = np.asarray(centroid_m, dtype=float)
     p, n, _ = box_surface_samples(np.asarray(box_center_m, dtype=float), np.asarray(half_m, dtype=float),
@@ -181,24 +155,14 @@ def hull_view_coverage(box_center_m: np.ndarray, half_m: np.ndarray, centroid_m:
     any_vis = vis.any(axis=0)
     p, n, region = p[any_vis], n[any_vis], region[any_vis]
     cams = np.asarray(camera_centers_m, dtype=float).reshape(-1, 3)
-    finite = np.isfinite(cams).all(axis=1)
-    cams = cams[finite]
+    cams = cams[np.isfinite(cams).all(axis=1)]
     cam_region = region_of_azimuth(azimuths(cams, c), geom.regions, geom.offset_rad) if len(cams) else np.zeros(0, int)
-    r, rings = geom.regions, geom.n_rings
-    ring = sample_rings(p, c, geom) if camera_rings is not None else np.zeros(len(p), dtype=int)
-    cam_ring = np.asarray(camera_rings, dtype=int)[finite] if camera_rings is not None else np.zeros(len(cams), dtype=int)
-    cell, cam_cell = ring * r + region, cam_ring * r + cam_region  # = the region with one ring
-    ok = seen_mask(p, n, cell, cams, cam_cell, max_incidence_deg=max_incidence_deg, min_cameras=min_cameras,
+    ok = seen_mask(p, n, region, cams, cam_region, max_incidence_deg=max_incidence_deg, min_cameras=min_cameras,
                    own_cameras=own_cameras, min_spread_deg=min_spread_deg)
-    samples = np.bincount(region, minlength=r)
-    seen = np.bincount(region[ok], minlength=r)
+    samples = np.bincount(region, minlength=geom.regions)
+    seen = np.bincount(region[ok], minlength=geom.regions)
     frac = np.where(samples > 0, seen / np.maximum(samples, 1), 1.0)
-    cells = None
-    if camera_rings is not None:
-        cs = np.bincount(cell, minlength=rings * r).reshape(rings, r)
-        cseen = np.bincount(cell[ok], minlength=rings * r).reshape(rings, r)
-        cells = np.where(cs > 0, cseen / np.maximum(cs, 1), 1.0)
-    return ViewCoverage(fraction=frac, samples=samples, seen=seen, cell_fraction=cells)
+    return ViewCoverage(fraction=frac, samples=samples, seen=seen)
 
 
 def _arc_distance_deg(arc_az_rad: np.ndarray, capture_az_rad: np.ndarray) -> np.ndarray:
@@ -228,7 +192,7 @@ def arc_coverage(capture_centers_m: np.ndarray, centroid_m: np.ndarray, geom: Or
     out = np.empty(geom.regions)
     for k in range(geom.regions):
         d = _arc_distance_deg(_region_arc(geom, k, step_deg), az)
-        out[k] = float(np.mean(d <= 0.5 * max_gap_deg + 1e-9))
+        out[k] = float(np.mean(d <= 0.5 * (max_gap_deg + ARC_SLACK_DEG) + 1e-9))
     return out
 
 
@@ -272,7 +236,7 @@ def arc_hold_azimuths(groups: list[tuple[np.ndarray, float]], centroid_m: np.nda
             cams = cams[np.isfinite(cams).all(axis=1)]
             if gap <= 0:
                 continue
-            e = _arc_distance_deg(arc, azimuths(cams, centroid_m) if len(cams) else np.zeros(0)) - 0.5 * gap
+            e = _arc_distance_deg(arc, azimuths(cams, centroid_m) if len(cams) else np.zeros(0)) - 0.5 * (gap + ARC_SLACK_DEG)
             if np.mean(e <= 1e-9) < 0.5:  # most of the arc unsampled by this group: fly it from the middle
                 empty = True
             else:

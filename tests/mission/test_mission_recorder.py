@@ -67,3 +67,32 @@ def test_a_hovering_uav_ends_its_run_but_the_static_orbit_never_does() -> None:
     rec.novel_only = True
     rec.watch_run(0, PilotState.SCAN, _at(44.5), t + 0.1, h)
     assert ended == [0]
+
+
+def test_frames_on_the_way_to_another_ring_are_skipped() -> None:
+    """With several rings a dynamic UAV climbs from one to the next at its azimuth; a frame whose
+    height is more than the tolerance from the pilot's set-point is skipped (``between_rings``,
+    ending the run); on the ring, at the set-point, it is not. Off (None): never."""
+    import asyncio
+    from types import SimpleNamespace
+
+    ended: list[int] = []
+    rec = _recorder(ended)
+    rec.ring_change_tolerance_m = 0.05
+    rec._run_open[0] = True
+    h = PoseHistory()
+    for k in range(11):  # climbing from 1.0 to 1.2 m at azimuth 30 over 0.25 s
+        h.add(Telemetry(10.0 + 0.025 * k, 0, _at(30.0, z=1.0 + 0.02 * k), 0.0))
+    frame = SimpleNamespace(t_header_mono=10.125, t_wall=0.0, image=None)
+    climbing = SimpleNamespace(state=PilotState.SCAN, target=(*_at(30.0, z=1.45)[:2], 1.45, 0.0))
+    asyncio.run(rec._handle(0, frame, climbing, h))  # at 1.1 m, set-point 1.45 m
+    assert rec.counts[0].skipped["between_rings"] == 1 and ended == [0]
+    rec.ring_change_tolerance_m = None
+    rec.novel_only = False
+    rec._last[0] = (_at(30.0, z=1.1), 0.0)  # just stored there: the spacing rule skips it instead
+    asyncio.run(rec._handle(0, frame, climbing, h))
+    assert rec.counts[0].skipped == {"between_rings": 1, "spacing": 1}
+    rec.ring_change_tolerance_m = 0.05
+    on_ring = SimpleNamespace(state=PilotState.SCAN, target=(*_at(30.0)[:2], 1.12, 0.0))  # 2 cm: on its ring
+    asyncio.run(rec._handle(0, frame, on_ring, h))
+    assert rec.counts[0].skipped == {"between_rings": 1, "spacing": 2}

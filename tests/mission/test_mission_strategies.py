@@ -1,5 +1,6 @@
 """What a pilot flies while it scans a dynamic policy (``n3dr/mission/strategies.py``): a plan that is
-the one the UAV flies already is not re-sent (the slow orbit goes on), a new one preempts at once."""
+the one the UAV flies already is not re-sent when the daemon says so (``keep_same``: the live model
+has not grown since it was sent), the slow orbit goes on; a new one preempts at once."""
 
 from __future__ import annotations
 
@@ -70,17 +71,20 @@ def test_the_plan_flown_already_is_kept_and_a_new_one_preempts() -> None:
         task = asyncio.create_task(scan.scan(pilot))
         while len(pilot.yaws) < 2 + 3 + 1:  # path, one slow-orbit cycle, into the next
             await asyncio.sleep(0)
-        sent.append(scan.set_plan(0, same))
+        sent.append(scan.set_plan(0, same, keep_same=True))
         n = len(pilot.yaws)
         while len(pilot.yaws) < n + 4:
             await asyncio.sleep(0)
-        sent.append(scan.set_plan(0, other))
+        sent.append(scan.set_plan(0, other, keep_same=True))
         while 3.0 not in pilot.yaws or len(pilot.yaws) < pilot.yaws.index(3.0) + 2:
             await asyncio.sleep(0)
         task.cancel()
         return pilot, sent
 
     pilot, sent = asyncio.run(fly())
+    fresh = DynamicScan(GEOM, LIMITS, (0.0, 0.0, 1.0), 1, journal=_Journal())
+    fresh.current[0] = a
+    assert fresh.set_plan(0, same) and fresh.plans[0] is same  # without keep_same: re-sent as before
     assert sent == [True, False, True]
     assert 2.0 not in pilot.yaws and 2.01 not in pilot.yaws  # the same plan was never flown: no restart of its path
     k = pilot.yaws.index(3.0)  # the new region's path came right after a slow-orbit set-point of the first plan

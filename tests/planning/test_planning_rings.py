@@ -19,7 +19,7 @@ from n3dr.planning import synthetic as syn
 from n3dr.planning.coverage import CoverageInput
 from n3dr.planning.orbit import OrbitPlan
 from n3dr.planning.policies import decide, opposing_starts, settings_from_config
-from n3dr.planning.view_coverage import capture_rings, sample_rings
+from n3dr.planning.view_coverage import capture_rings
 
 RINGS = (0.225, 0.675)
 CENTRE = (0.0, 0.0, 0.45)
@@ -65,25 +65,22 @@ def _flown(rings_flown: list[int], *, shift: float = 0.0) -> tuple[np.ndarray, t
     return np.concatenate(cams), tuple(uavs)
 
 
-def test_samples_and_captures_belong_to_the_ring_that_views_them() -> None:
+def test_captures_belong_to_the_ring_of_their_uav_nearest_their_height() -> None:
     g = _settings().geom
     assert g.n_rings == 2 and [g.cell_altitude_m(1, j) for j in (0, 1)] == pytest.approx([0.325, 0.775])
-    # level camera: a point belongs to the ring nearest its height (the slab the ring looks at)
-    pts = np.array([[0.15, 0.0, 0.05], [0.15, 0.0, 0.44], [0.0, 0.15, 0.46], [-0.15, 0.0, 0.9]])
-    assert sample_rings(pts, np.array(CENTRE), g).tolist() == [0, 0, 1, 1]
-    # a camera pitched down 20 degrees at ring 1 (0.675 m, 0.85 m from the side) looks at 0.37 m
-    tilted = dataclasses.replace(g, camera_pitch_down_rad=np.deg2rad(20.0))
-    assert sample_rings(np.array([[0.15, 0.0, 0.40], [0.15, 0.0, 0.10]]), np.array(CENTRE), tilted).tolist() == [1, 0]
-    # captures: the ring of their UAV; UAV 1 on ring 0 (0.325 m) and UAV 0 on ring 1 (0.675 m)
+    # UAV 1 on ring 0 (0.325 m) and UAV 0 on ring 1 (0.675 m): 0.33 and 0.66 m are 3 cm apart in
+    # height but on different rings; without the UAVs, the heights' 1-D k-means from the ring altitudes
     cams = np.array([[1.0, 0.0, 0.33], [1.0, 0.0, 0.66], [1.0, 0.0, 0.76], [1.0, 0.0, 0.30]])
     assert capture_rings(cams, g, np.array([1, 0, 1, 0])).tolist() == [0, 1, 1, 0]
+    assert capture_rings(cams[[0, 2, 3]], g).tolist() == [0, 1, 0]
     assert capture_rings(cams, _settings(rings=(0.225,)).geom, np.array([1, 0, 1, 0])).tolist() == [0, 0, 0, 0]
+    assert [g.ring_of_altitude(1, z) for z in (0.33, 0.6, 0.8)] == [0, 1, 1]
 
 
 def test_an_unflown_upper_ring_is_flagged_and_chosen(tall) -> None:
     """Both UAVs flew ring 0 all around. The one-ring rule (the planner before rings) sees the whole
-    hull faced from below and stops "covered"; with the plan's two rings every ring-1 cell is still
-    to photograph, both UAVs are sent there (distinct regions) and each plan's goal is at
+    hull faced from below and stops "covered"; with the plan's two rings every ring-1 cell's arc is
+    unflown, so it is still to photograph, both UAVs are sent there (distinct regions) and each plan's goal is at
     ``OrbitPlan.altitude_m(uav, 1)``, reached by a climb at the UAV's own azimuth first."""
     cams, uavs = _flown([0])
     inp = CoverageInput(_sfm(tall, cams, 3), capture_centers_m=cams, capture_uavs=uavs)
@@ -96,7 +93,8 @@ def test_an_unflown_upper_ring_is_flagged_and_chosen(tall) -> None:
     assert not d.terminate and d.n_rings == 2
     cells = {(c.ring, c.region): c for c in d.cells}
     assert all(cells[(0, k)].photographed and cells[(0, k)].arc == 1.0 for k in range(4)), d.cells
-    assert all(not cells[(1, k)].photographed and cells[(1, k)].seen < 0.3 and cells[(1, k)].arc == 0.0 for k in range(4)), d.cells
+    assert all(not cells[(1, k)].photographed and cells[(1, k)].arc == 0.0 for k in range(4)), d.cells
+    assert all(c.seen >= 0.95 for c in d.cells)  # the hull faced from ring 0: the view rule alone would pass
     assert not any(r.covered or r.photographed for r in d.regions)
     plan = _plan()
     assert len(d.plans) == 2 and len({p.region for p in d.plans}) == 2

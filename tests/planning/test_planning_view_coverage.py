@@ -13,6 +13,7 @@ from n3dr.planning import synthetic as syn
 from n3dr.planning.coverage import CoverageInput, OrbitGeometry
 from n3dr.planning.policies import decide, opposing_starts
 from n3dr.planning.view_coverage import (
+    ARC_SLACK_DEG,
     arc_coverage,
     arc_hold_azimuths,
     hull_view_coverage,
@@ -140,11 +141,13 @@ def test_arc_coverage_is_the_arc_within_half_the_largest_gap_of_a_capture() -> N
 
     even = at(np.arange(0.0, 360.0, 10.0))  # 10-degree steps everywhere
     np.testing.assert_allclose(arc_coverage(even, c, g, 12.0), 1.0)
-    assert arc_coverage(even, c, g, 8.0).max() < 0.85  # 10 > 8: holes of 2 degrees in every step
-    # region 0 (0-90 deg) with a 40-degree hole from 30 to 70: 40 - 12 = 28 of its 90 degrees are uncovered
+    assert ARC_SLACK_DEG == 1.5
+    assert arc_coverage(even, c, g, 6.0).max() < 0.85  # 10 > 6 + 1.5: holes of 2.5 degrees in every step
+    np.testing.assert_allclose(arc_coverage(even, c, g, 9.0), 1.0)  # 10 ≤ 9 + 1.5: within the slack
+    # region 0 (0-90 deg) with a 40-degree hole from 30 to 70: 40 - 12 - 1.5 = 26.5 of its 90 degrees are uncovered
     holed = at(np.array([0.0, 10.0, 20.0, 30.0, 70.0, 80.0, 90.0]))
     a = arc_coverage(holed, c, g, 12.0)
-    assert a[0] == pytest.approx(1 - 28 / 90, abs=0.01) and a[2] == 0.0
+    assert a[0] == pytest.approx(1 - 26.5 / 90, abs=0.01) and a[2] == 0.0
     hold = np.degrees(arc_hold_azimuths([(holed, 12.0)], c, g))
     assert hold[0] == pytest.approx(50.0, abs=0.3)  # the middle of the hole
     assert hold[2] == pytest.approx(225.0, abs=0.3)  # no capture reaches region 2: its centre
