@@ -140,6 +140,14 @@ class MissionConfig(Section):
         35.0, ge=0.0, le=80.0,
         description="Auto altitude: the top ring is raised until the object's top is seen from this elevation, as far as the object's box still fits the image.",
     )
+    top_ring: Literal["auto", "off"] = Field(
+        "off",
+        description="Auto altitude: auto adds a ring above the object (when fewer than 3 rings) from which its top face is seen at least top_view_elevation_deg and fits the image, if the rings cannot see it; off: the rings only.",
+    )
+    top_view_elevation_deg: float = Field(
+        8.0, ge=0.0, le=60.0,
+        description="top_ring = auto: the top face counts as seen when the highest ring looks down on its centre from at least this elevation.",
+    )
     fallback_orbit_radius_m: float = Field(
         1.0, gt=0.1, le=5.0, description="Auto radius before anything is known about the object (no object_size_m, no cloud yet), metres."
     )

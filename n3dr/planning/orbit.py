@@ -25,6 +25,13 @@ Rules (``mission.*`` fields in brackets):
   stays 4 % of the shorter side inside every image edge for every UAV (i·Δz included) at
   every azimuth — so the top face is seen as well as the camera allows (with a level camera
   and a large fill that is hardly at all: the object already fills the frame).
+* **Top ring** (``top_ring = "auto"``): when the highest ring still looks at the object's top face
+  from below ``top_view_elevation_deg`` (its centre seen from UAV 0's ring) and there are fewer
+  than three rings, one more ring is added at the same radius, as high as the top face (a thin
+  slab) still fits every image with the margin above for every UAV, between
+  ``top_view_elevation_deg`` and ``max_view_elevation_deg`` above the face's centre. Its images
+  see the top face and the upper sides; the lower rings keep the sides. Not added when no
+  elevation in that range fits, when the altitude is fixed, or with ``top_ring = "off"``.
 
 The offline captures (:func:`n3dr.sim.dataset.render_orbit_capture`), ``n3dr plan`` and the
 mission daemon all call :func:`plan_orbit`; sessions store the result as ``orbit.json``
@@ -71,7 +78,9 @@ class OrbitPlan:
         delta_z_m: altitude offset between UAVs.
         fill_fraction: fraction of the shorter image side one ring's slab sphere fills at
             ``radius_m`` (what the auto radius aimed for, or what a fixed radius gives).
-        view_elevation_deg: elevation of the top ring above its slab centre, seen from the object.
+        view_elevation_deg: elevation of the top ring above its slab centre, seen from the object
+            (of the top ring's view of the top face's centre when ``top_ring``).
+        top_ring: whether the last ring is the one added to see the top face (``mission.top_ring``).
     """
 
     center_m: tuple[float, float, float]
@@ -83,6 +92,7 @@ class OrbitPlan:
     delta_z_m: float = 0.1
     fill_fraction: float = 0.0
     view_elevation_deg: float = 0.0
+    top_ring: bool = False
 
     @property
     def n_rings(self) -> int:
@@ -116,6 +126,7 @@ class OrbitPlan:
             "delta_z_m": float(self.delta_z_m),
             "fill_fraction": float(self.fill_fraction),
             "view_elevation_deg": float(self.view_elevation_deg),
+            "top_ring": bool(self.top_ring),
         }
 
     @staticmethod
@@ -135,6 +146,7 @@ class OrbitPlan:
                 delta_z_m=float(d.get("delta_z_m", 0.1)),
                 fill_fraction=float(d.get("fill_fraction", 0.0)),
                 view_elevation_deg=float(d.get("view_elevation_deg", 0.0)),
+                top_ring=bool(d.get("top_ring", False)),
             )
         except (KeyError, TypeError, ValueError) as e:
             raise InputError(f"orbit plan: missing or invalid field ({type(e).__name__}: {e})") from None
@@ -329,6 +341,13 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
         alts = [fixed_alt + j * slab_h for j in range(n_rings)]
     alts = [float(min(MAX_ALTITUDE_M, max(MIN_ALTITUDE_M, a))) for a in alts]
     view_elev = math.degrees(math.atan2(alts[-1] - slab_z[-1], R))
+    top = None
+    if mission.top_ring == "auto" and fixed_alt is None and n_rings < MAX_RINGS:
+        top = top_ring_altitude_m(center, half, R, alts[-1], uav_dz, K, pitch, margin_px,
+                                  float(mission.top_view_elevation_deg), float(mission.max_view_elevation_deg))
+    if top is not None:
+        alts.append(top)
+        view_elev = math.degrees(math.atan2(top - (center[2] + half[2]), R))
     fill = fill_fraction_at(math.hypot(R, alts[-1] - slab_z[-1]), slab_r, K)
     return OrbitPlan(
         center_m=tuple(float(v) for v in center),  # type: ignore[arg-type]
@@ -340,7 +359,33 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
         delta_z_m=dz,
         fill_fraction=float(fill),
         view_elevation_deg=float(view_elev),
+        top_ring=top is not None,
     )
+
+
+def top_ring_altitude_m(center_m: np.ndarray, half_m: np.ndarray, radius_m: float, highest_ring_m: float,
+                        uav_dz_m: list[float], K: CameraIntrinsics, pitch_down_rad: float, margin_px: float,
+                        min_elevation_deg: float, max_elevation_deg: float) -> float | None:
+    """Altitude (UAV 0) of a ring that sees the top face of the box ``center ± half``, or None.
+
+    None when the ring at ``highest_ring_m`` already sees the face's centre from
+    ``min_elevation_deg`` or more, or when no elevation in ``[min, max]`` (1-degree steps, the
+    highest first) keeps the face — a 1 cm slab — ``margin_px`` inside every image of every UAV
+    (``uav_dz_m`` offsets) at every azimuth of the ring of ``radius_m``.
+    """
+    z_top = float(center_m[2] + half_m[2])
+    if math.degrees(math.atan2(highest_ring_m - z_top, radius_m)) >= min_elevation_deg:
+        return None
+    face_c = np.array([center_m[0], center_m[1], z_top])
+    face_half = np.array([half_m[0], half_m[1], 0.005])
+    lo = max(min_elevation_deg, 1.0)
+    for e_deg in np.arange(max_elevation_deg, lo - 1e-9, -1.0):
+        z = z_top + radius_m * math.tan(math.radians(float(e_deg)))
+        if z + uav_dz_m[-1] > MAX_ALTITUDE_M or z < highest_ring_m:
+            continue
+        if box_fits(face_c, face_half, radius_m, [z + d for d in uav_dz_m], K, pitch_down_rad, margin_px):
+            return float(z)
+    return None
 
 
 def _fallback_plan(mission: Any, K: CameraIntrinsics, centroid: np.ndarray | None, oc: np.ndarray,
