@@ -435,28 +435,43 @@ def write_orbit_plan(plan: OrbitPlan, path: Any) -> None:
 # ----------------------------------------------------------------------------- the static orbit
 
 
+def ring_turns(plan: OrbitPlan, n_uavs: int) -> list[float]:
+    """Turns of each ring a UAV of an ``n_uavs`` fleet flies, per revolution of the static orbit.
+
+    1 for every ring but the top ring (``plan.top_ring``), which the UAVs share: each flies
+    1/``n_uavs`` of it from its own start, so the fleet goes once around above the object and
+    the sides' rings keep most of the images.
+    """
+    turns = [1.0] * plan.n_rings
+    if plan.top_ring and n_uavs > 1:
+        turns[-1] = 1.0 / n_uavs
+    return turns
+
+
 def static_orbit_views(plan: OrbitPlan, n_uavs: int, n_images: int, *, revolutions: float = 1.0,
                        start_azimuths_rad: list[float] | None = None) -> list[OrbitView]:
     """The images of the static baseline orbit in capture order (UAVs interleaved).
 
     UAV k starts at ``start_azimuths_rad[k]`` (default π·k: the two UAVs opposite each other)
-    and flies ``revolutions`` counter-clockwise turns on each ring, lowest ring first, yaw
-    locked on the object centre; its images are spread evenly over its turns. Image i belongs
-    to UAV ``i % n_uavs``.
+    and flies ``revolutions × ring_turns`` counter-clockwise turns on each ring, lowest ring
+    first, yaw locked on the object centre; its images are spread evenly along its whole path
+    (so a ring gets images in proportion to its turns). Image i belongs to UAV ``i % n_uavs``.
     """
     if n_uavs < 1 or n_images < 1:
         raise InputError("a static orbit needs at least one UAV and one image")
     starts = start_azimuths_rad or [math.pi * k for k in range(n_uavs)]
     per_uav = [len(range(k, n_images, n_uavs)) for k in range(n_uavs)]
+    turns = ring_turns(plan, n_uavs)
+    ends = np.cumsum(turns)
     c = np.asarray(plan.center_m, float)
     out = []
     for i in range(n_images):
         k, j = i % n_uavs, i // n_uavs
         n_k = max(1, per_uav[k])
-        per_ring = n_k / plan.n_rings
-        ring = min(plan.n_rings - 1, int(j // per_ring))
-        j_ring = j - ring * per_ring
-        theta = starts[k] + 2 * math.pi * revolutions * j_ring / per_ring
+        s = (j + 0.5) * float(ends[-1]) / n_k  # position along the UAV's path, in turns
+        ring = min(plan.n_rings - 1, int(np.searchsorted(ends, s, side="right")))
+        s_ring = s - (float(ends[ring - 1]) if ring else 0.0)
+        theta = starts[k] + 2 * math.pi * revolutions * (s_ring - 0.5 * float(ends[-1]) / n_k)
         pos = plan.position_m(k, ring, theta)
         out.append(OrbitView(k, j, ring, float(theta % (2 * math.pi)), tuple(float(v) for v in pos),  # type: ignore[arg-type]
                              yaw_towards(pos, c)))

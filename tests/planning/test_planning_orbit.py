@@ -16,6 +16,7 @@ from n3dr.planning.orbit import (
     fill_fraction_at,
     plan_orbit,
     ring_count,
+    ring_turns,
     static_orbit_views,
 )
 
@@ -116,6 +117,78 @@ def test_top_ring_is_raised_while_the_box_fits():
             uv, z = project_points(K.K, T, corners)
             assert (z > 0).all() and (uv[:, 1] <= 244).all() and (uv[:, 1] >= 0).all()
             assert (uv[:, 0] >= 0).all() and (uv[:, 0] <= 324).all()
+
+
+def _face_projections(plan: OrbitPlan, mission, face_z: float, half_xy: tuple[float, float], uav: int, ring: int):
+    """(24·4, 2) pixels of the top face's corners seen from 24 azimuths of ``ring`` by ``uav``; and the depths."""
+    K = mission.camera.intrinsics()
+    c = np.array(plan.center_m)
+    corners = np.array([[c[0] + sx * half_xy[0], c[1] + sy * half_xy[1], face_z] for sx in (-1, 1) for sy in (-1, 1)])
+    uvs, zs = [], []
+    for a in np.linspace(0, 2 * math.pi, 24, endpoint=False):
+        pos = plan.position_m(uav, ring, a)
+        T = pose_from_position_yaw(pos, yaw_towards(pos, plan.center_m)) @ body_to_camera_mount(mission.camera.mount_pitch_down_rad)
+        uv, z = project_points(K.K, T, corners)
+        uvs.append(uv)
+        zs.append(z)
+    return np.concatenate(uvs), np.concatenate(zs)
+
+
+def test_a_top_ring_sees_the_top_face_that_the_rings_cannot():
+    # printed at the default fill: its one ring flies level with the top face (1 degree), so no
+    # camera sees the face; top_ring = auto adds a ring above it, at the same radius
+    off = plan_orbit(_mission(object_size_m=PRINTED, object_centroid_m=(0.0, 0.0, 1.0), top_ring="off"))
+    m = _mission(object_size_m=PRINTED, object_centroid_m=(0.0, 0.0, 1.0), top_ring="auto")
+    plan = plan_orbit(m)
+    assert off.n_rings == 1 and not off.top_ring and off.view_elevation_deg < 2.0
+    assert plan.n_rings == 2 and plan.top_ring
+    assert plan.radius_m == off.radius_m and plan.ring_altitudes_m[0] == off.ring_altitudes_m[0]  # the sides' ring is kept
+    z_top = 1.0 + 0.5 * PRINTED[2]
+    elev = math.degrees(math.atan2(plan.ring_altitudes_m[1] - z_top, plan.radius_m))
+    assert elev == pytest.approx(plan.view_elevation_deg, abs=1e-6)
+    assert m.top_view_elevation_deg <= elev <= m.max_view_elevation_deg
+    # the whole top face is in every image of both UAVs on the top ring, 4 % of the 244 px side from the edges
+    margin = 0.04 * 244
+    for uav in (0, 1):
+        uv, z = _face_projections(plan, m, z_top, (0.5 * PRINTED[0], 0.5 * PRINTED[1]), uav, 1)
+        assert (z > 0).all()
+        assert (uv[:, 0] >= margin - 1e-6).all() and (uv[:, 0] <= 324 - margin + 1e-6).all()
+        assert (uv[:, 1] >= margin - 1e-6).all() and (uv[:, 1] <= 244 - margin + 1e-6).all()
+    # and it is the highest such ring: one degree higher, some corner leaves the frame for some UAV
+    higher = OrbitPlan(**{**plan.__dict__, "ring_altitudes_m": (plan.ring_altitudes_m[0],
+                       z_top + plan.radius_m * math.tan(math.radians(elev + 1.0)))})
+    outside = False
+    for uav in (0, 1):
+        uv, _ = _face_projections(higher, m, z_top, (0.5 * PRINTED[0], 0.5 * PRINTED[1]), uav, 1)
+        outside |= bool((uv[:, 1] > 244 - margin).any() or (uv[:, 1] < margin).any()
+                        or (uv[:, 0] < margin).any() or (uv[:, 0] > 324 - margin).any())
+    assert outside
+    d = plan.to_dict()
+    assert d["top_ring"] is True and OrbitPlan.from_dict(d) == plan
+
+
+def test_no_top_ring_when_it_is_seen_fixed_or_three_rings():
+    # a small fill already raises the only ring above the top face (test above: > 5 degrees):
+    # with the threshold at 3 degrees it counts as seen, so nothing is added
+    seen = plan_orbit(_mission(object_size_m=PRINTED, object_centroid_m=(0.0, 0.0, 1.0), object_fill_fraction=0.4,
+                               top_ring="auto", top_view_elevation_deg=3.0))
+    assert seen.n_rings == 1 and not seen.top_ring
+    fixed = plan_orbit(_mission(object_size_m=PRINTED, object_centroid_m=(0.0, 0.0, 1.0), altitude_m=1.0, top_ring="auto"))
+    assert fixed.n_rings == 1 and not fixed.top_ring
+    three = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), rings=3, top_ring="auto"))
+    assert three.n_rings == 3 and not three.top_ring
+    tall = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), top_ring="auto"))
+    assert tall.n_rings == 3 and tall.top_ring and tall.ring_altitudes_m[:2] == (pytest.approx(0.775), pytest.approx(1.225))
+    # static orbits: the two UAVs share the top ring (half a turn each, from opposite starts), so
+    # it gets half a side ring's images and, together, one turn around the object
+    views = static_orbit_views(tall, 2, 60)
+    assert [sum(v.ring == r for v in views) for r in range(3)] == [24, 24, 12]
+    top = [v for v in views if v.ring == 2]
+    for k in (0, 1):
+        az = np.unwrap([v.azimuth_rad for v in top if v.uav == k])
+        assert math.remainder(az[0] - math.pi * k, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+        assert az[-1] - az[0] == pytest.approx(math.pi * 5 / 6)
+    assert ring_turns(tall, 1) == [1.0, 1.0, 1.0] and ring_turns(tall, 2) == [1.0, 1.0, 0.5]
 
 
 def test_fixed_numbers_are_kept_and_nothing_known_falls_back():
