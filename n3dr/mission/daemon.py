@@ -56,7 +56,7 @@ class MissionDaemon:
     """Compose links, streams, SfM and the coverage manager; see the module docstring."""
 
     def __init__(self, config: N3drConfig, session: Session, *, cache_dir: Path, status: Any | None = None) -> None:
-        from n3dr.planning.orbit import plan_orbit
+        from n3dr.planning.orbit import plan_orbit, ring_turns
         from n3dr.planning.policies import settings_from_config
 
         self.config = config
@@ -92,10 +92,11 @@ class MissionDaemon:
             self.pilots.append(Pilot(i, u.name, self.links[i], st, session, preflight=self._preflight,
                                      capture=self._capture, on_state=self._on_state))
         if self.policy == "static":
-            spacing = (static_spacing_rad(n, self.orbit.n_rings, f.static_revolutions, m.image_budget)
+            turns = ring_turns(self.orbit, n)
+            spacing = (static_spacing_rad(n, sum(turns), f.static_revolutions, m.image_budget)
                        if f.static_capture_spacing_deg == "auto" else math.radians(float(f.static_capture_spacing_deg)))
             self.strategy: Any = StaticOrbit(self.orbit, speed_mps=f.static_speed_mps, revolutions=f.static_revolutions,
-                                             journal=session)
+                                             journal=session, ring_turns=turns)
         else:
             spacing = math.radians(f.capture_spacing_deg)
             self.strategy = DynamicScan(self.geom, self.settings.limits, self._centroid(), n, journal=session)

@@ -48,9 +48,13 @@ def clamp_to_fence(position_m: tuple[float, float, float], lo_m: tuple[float, fl
     return c, any(abs(a - b) > 1e-9 for a, b in zip(c, position_m, strict=True))  # type: ignore[return-value]
 
 
-def static_spacing_rad(n_uavs: int, rings: int, revolutions: float, image_budget: int) -> float:
-    """Arc between two stored images of the static orbit: the UAVs' whole orbit spread over the budget."""
-    total = 2 * math.pi * revolutions * rings * n_uavs
+def static_spacing_rad(n_uavs: int, turns: float, revolutions: float, image_budget: int) -> float:
+    """Arc between two stored images of the static orbit: the UAVs' whole orbit spread over the budget.
+
+    ``turns``: the turns one UAV flies per revolution, all rings together
+    (``sum(n3dr.planning.orbit.ring_turns(plan, n_uavs))``; the number of rings without a top ring).
+    """
+    total = 2 * math.pi * revolutions * turns * n_uavs
     return max(math.radians(1.0), total / max(image_budget, 1))
 
 

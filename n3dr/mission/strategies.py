@@ -20,8 +20,10 @@ from n3dr.mission.pilot import Pilot
 
 
 class StaticOrbit:
-    def __init__(self, orbit: Any, *, speed_mps: float, revolutions: float, journal: Any, step_deg: float = 15.0) -> None:
+    def __init__(self, orbit: Any, *, speed_mps: float, revolutions: float, journal: Any, step_deg: float = 15.0,
+                 ring_turns: list[float] | None = None) -> None:
         self.orbit = orbit
+        self.ring_turns = ring_turns or [1.0] * orbit.n_rings  # turns per revolution on each ring (the top ring is shared)
         self.speed_mps = speed_mps
         self.revolutions = revolutions
         self.journal = journal
@@ -32,7 +34,8 @@ class StaticOrbit:
         c = tuple(float(v) for v in o.center_m)
         a0 = start_azimuth(pilot.s.start_m, c, i)
         for ring in range(o.n_rings):
-            wps = orbit_waypoints(c, o.radius_m, o.altitude_m(i, ring), a0, 2 * math.pi * self.revolutions, self.step_rad)
+            wps = orbit_waypoints(c, o.radius_m, o.altitude_m(i, ring), a0, 2 * math.pi * self.revolutions * self.ring_turns[ring],
+                                  self.step_rad)
             await pilot.go_to(wps[0])  # onto the ring (or up to the next one)
             self.journal.journal_event("ring", uav=i, ring=ring, altitude_m=round(o.altitude_m(i, ring), 3))
             leg_s = max(0.5, o.radius_m * self.step_rad / self.speed_mps)

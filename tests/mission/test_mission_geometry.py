@@ -59,6 +59,8 @@ def test_capture_rule() -> None:
     assert not revisits([], (1.0, 0.0, 1.0), r, sp)
     # two UAVs, one ring, one turn each, 100 images: one every 7.2°
     assert math.degrees(static_spacing_rad(2, 1, 1.0, 100)) == pytest.approx(7.2)
+    # a shared top ring (half a turn per UAV): 1.5 turns each, 2 UAVs, 150 images -> 7.2 degrees again
+    assert math.degrees(static_spacing_rad(2, 1.5, 1.0, 150)) == pytest.approx(7.2)
 
 
 def test_bootstrap_points_offset_sideways_facing_the_centre() -> None:
