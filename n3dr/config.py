@@ -140,9 +140,9 @@ class MissionConfig(Section):
         35.0, ge=0.0, le=80.0,
         description="Auto altitude: the top ring is raised until the object's top is seen from this elevation, as far as the object's box still fits the image.",
     )
-    top_ring: Literal["auto", "off"] = Field(
-        "off",
-        description="Auto altitude: auto adds a ring above the object (when fewer than 3 rings) from which its top face is seen at least top_view_elevation_deg and fits the image, if the rings cannot see it; off: the rings only.",
+    top_ring: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Auto altitude: on adds a ring above the object (when fewer than 3 rings) from which its top face is seen at least top_view_elevation_deg and fits the image, if the rings cannot see it; auto: the same for objects no taller than ring_max_aspect x their width only (their top face is a large part of them); off: the rings only.",
     )
     top_view_elevation_deg: float = Field(
         8.0, ge=0.0, le=60.0,

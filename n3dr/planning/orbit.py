@@ -25,13 +25,17 @@ Rules (``mission.*`` fields in brackets):
   stays 4 % of the shorter side inside every image edge for every UAV (i·Δz included) at
   every azimuth — so the top face is seen as well as the camera allows (with a level camera
   and a large fill that is hardly at all: the object already fills the frame).
-* **Top ring** (``top_ring = "auto"``): when the highest ring still looks at the object's top face
-  from below ``top_view_elevation_deg`` (its centre seen from UAV 0's ring) and there are fewer
-  than three rings, one more ring is added at the same radius, as high as the top face (a thin
-  slab) still fits every image with the margin above for every UAV, between
-  ``top_view_elevation_deg`` and ``max_view_elevation_deg`` above the face's centre. Its images
-  see the top face and the upper sides; the lower rings keep the sides. Not added when no
-  elevation in that range fits, when the altitude is fixed, or with ``top_ring = "off"``.
+* **Top ring** (``top_ring``): when the highest ring still looks at the object's top face from
+  below ``top_view_elevation_deg`` (its centre seen from UAV 0's ring) and there are fewer than
+  three rings, one more ring is added at the same radius, as high as the top face (a thin slab)
+  still fits every image with the margin above for every UAV, between ``top_view_elevation_deg``
+  and ``max_view_elevation_deg`` above the face's centre. Its images see the top face and the
+  upper sides; the lower rings keep the sides. The UAVs share it (:func:`ring_turns`). ``on``:
+  for any plan; ``auto`` (default): only for an object that ``rings = "auto"`` gives one ring —
+  no taller than ``ring_max_aspect`` × its width — whose top face is a large part of its surface (printed: 21 %
+  of its box), while a tall object's top is a small part (tall: 7 %) and another ring there cost
+  its live model's shape in the lab (``docs/scan.md``); ``off``: never. Not added when no
+  elevation in that range fits or when the altitude is fixed.
 
 The offline captures (:func:`n3dr.sim.dataset.render_orbit_capture`), ``n3dr plan`` and the
 mission daemon all call :func:`plan_orbit`; sessions store the result as ``orbit.json``
@@ -342,7 +346,8 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
     alts = [float(min(MAX_ALTITUDE_M, max(MIN_ALTITUDE_M, a))) for a in alts]
     view_elev = math.degrees(math.atan2(alts[-1] - slab_z[-1], R))
     top = None
-    if mission.top_ring == "auto" and fixed_alt is None and n_rings < MAX_RINGS:
+    wants_top = mission.top_ring == "on" or (mission.top_ring == "auto" and ring_count(size, mission.ring_max_aspect) == 1)
+    if wants_top and fixed_alt is None and n_rings < MAX_RINGS:
         top = top_ring_altitude_m(center, half, R, alts[-1], uav_dz, K, pitch, margin_px,
                                   float(mission.top_view_elevation_deg), float(mission.max_view_elevation_deg))
     if top is not None:

@@ -175,9 +175,12 @@ def test_no_top_ring_when_it_is_seen_fixed_or_three_rings():
     assert seen.n_rings == 1 and not seen.top_ring
     fixed = plan_orbit(_mission(object_size_m=PRINTED, object_centroid_m=(0.0, 0.0, 1.0), altitude_m=1.0, top_ring="auto"))
     assert fixed.n_rings == 1 and not fixed.top_ring
-    three = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), rings=3, top_ring="auto"))
+    three = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), rings=3, top_ring="on"))
     assert three.n_rings == 3 and not three.top_ring
-    tall = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), top_ring="auto"))
+    # auto: a tall object's rings are for its sides (its top is 7 % of its box); "on" adds the top ring anyway
+    auto = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), top_ring="auto"))
+    assert auto.n_rings == 2 and not auto.top_ring
+    tall = plan_orbit(_mission(object_size_m=TALL, object_centroid_m=(0.2, -0.1, 1.0), top_ring="on"))
     assert tall.n_rings == 3 and tall.top_ring and tall.ring_altitudes_m[:2] == (pytest.approx(0.775), pytest.approx(1.225))
     # static orbits: the two UAVs share the top ring (half a turn each, from opposite starts), so
     # it gets half a side ring's images and, together, one turn around the object
