@@ -81,6 +81,8 @@ class PoolSection(_M):
     match_rule: Literal["window", "offsets"] = Field(
         "window", description="window: every pair up to the largest offset on a ring (the second one across rings); offsets: the nearest image at each offset.")
     seed: int = 0
+    top_ring: Literal["auto", "on", "off"] = Field(
+        "off", description="mission.top_ring of the pool's orbit: off = the paper's level circles (the default here, so the paper's tables stay comparable); auto = the product's orbit.")
 
 
 class CellSection(_M):
@@ -210,7 +212,7 @@ def _pool_spec(spec: ExperimentSpec, scene: str):
     p = spec.pool
     return PoolSpec(scene=scene, images_per_uav=p.images_per_uav, positioning=p.positioning, camera_mode=p.camera_mode,
                     width_px=p.width_px, height_px=p.height_px, seed=p.seed,
-                    match_offsets_deg=tuple(p.match_offsets_deg), match_rule=p.match_rule)
+                    match_offsets_deg=tuple(p.match_offsets_deg), match_rule=p.match_rule, top_ring=p.top_ring)
 
 
 def cell_job(pool_root: str, cell: dict, settings: dict, work_dir: str) -> dict:

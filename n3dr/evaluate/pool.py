@@ -55,9 +55,15 @@ class PoolSpec:
     """``window`` (every pair up to the offsets) or ``offsets`` (the nearest image at each offset;
     the first reduced runs: an evenly spaced subsample whose spacing fell between two offsets lost
     most of its pairs)."""
+    top_ring: str = "off"
+    """``mission.top_ring`` of the pool's orbit: ``off`` (the paper's level circles, and every pool
+    before the product's orbit gained its top ring) or ``auto`` / ``on`` (the product's orbit)."""
 
     def key(self) -> str:
-        blob = json.dumps(self.__dict__, sort_keys=True).encode()
+        d = dict(self.__dict__)
+        if d["top_ring"] == "off":  # pools rendered before the field existed keep their keys
+            del d["top_ring"]
+        blob = json.dumps(d, sort_keys=True).encode()
         return f"{self.scene}-{hashlib.sha1(blob).hexdigest()[:10]}"
 
 
@@ -156,6 +162,7 @@ def build_pool(root: Path, spec: PoolSpec, *, progress=None) -> Pool:
 
     root.mkdir(parents=True, exist_ok=True)
     cfg = load_config("sim")
+    cfg = cfg.model_copy(update={"mission": cfg.mission.model_copy(update={"top_ring": spec.top_ring})})
     session_dir = root / "session"
     if session_dir.exists():
         import shutil

@@ -39,3 +39,14 @@ def test_window_matches_every_pair_up_to_the_offsets_and_offsets_only_the_neares
     assert set(off) < set(win)
     with pytest.raises(InputError, match="match_rule"):
         match_partners(images, i, PoolSpec(match_rule="all"))
+
+
+def test_pool_key_names_the_orbit_and_keeps_old_pools():
+    import hashlib
+    import json
+
+    off = PoolSpec()
+    old_fields = {k: v for k, v in off.__dict__.items() if k != "top_ring"}  # a pool rendered before top_ring existed
+    old_key = f"printed-{hashlib.sha1(json.dumps(old_fields, sort_keys=True).encode()).hexdigest()[:10]}"
+    assert off.top_ring == "off" and off.key() == old_key  # the paper's level circles: cached pools stay valid
+    assert PoolSpec(top_ring="auto").key() != off.key()  # the product's orbit is another pool
