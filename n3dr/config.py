@@ -144,6 +144,10 @@ class MissionConfig(Section):
         "auto",
         description="Auto altitude: on adds a ring above the object (when fewer than 3 rings) from which its top face is seen at least top_view_elevation_deg and fits the image, if the rings cannot see it; auto: the same for objects no taller than ring_max_aspect x their width only (their top face is a large part of them); off: the rings only.",
     )
+    top_ring_max_spacing_deg: float = Field(
+        12.0, gt=0.0, le=90.0,
+        description="top_ring = auto: added only when the image budget leaves the static orbit's other rings images at most this far apart (with fewer images every one goes to the sides: SfM needs the overlap).",
+    )
     top_view_elevation_deg: float = Field(
         8.0, ge=0.0, le=60.0,
         description="top_ring = auto: the top face counts as seen when the highest ring looks down on its centre from at least this elevation.",

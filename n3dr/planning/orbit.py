@@ -34,8 +34,11 @@ Rules (``mission.*`` fields in brackets):
   for any plan; ``auto`` (default): only for an object that ``rings = "auto"`` gives one ring —
   no taller than ``ring_max_aspect`` × its width — whose top face is a large part of its surface (printed: 21 %
   of its box), while a tall object's top is a small part (tall: 7 %) and another ring there cost
-  its live model's shape in the lab (``docs/scan.md``); ``off``: never. Not added when no
-  elevation in that range fits or when the altitude is fixed.
+  its live model's shape in the lab (``docs/scan.md``) — and only when the image budget leaves
+  the static orbit's side ring images at most ``top_ring_max_spacing_deg`` (12°) apart
+  (:func:`side_spacing_deg`: 2 UAVs need a budget of 90 or more), since a sparse capture needs
+  every image on the sides for SfM to link them; ``off``: never. Not added when no elevation in
+  that range fits or when the altitude is fixed.
 
 The offline captures (:func:`n3dr.sim.dataset.render_orbit_capture`), ``n3dr plan`` and the
 mission daemon all call :func:`plan_orbit`; sessions store the result as ``orbit.json``
@@ -346,7 +349,10 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
     alts = [float(min(MAX_ALTITUDE_M, max(MIN_ALTITUDE_M, a))) for a in alts]
     view_elev = math.degrees(math.atan2(alts[-1] - slab_z[-1], R))
     top = None
-    wants_top = mission.top_ring == "on" or (mission.top_ring == "auto" and ring_count(size, mission.ring_max_aspect) == 1)
+    wants_top = mission.top_ring == "on" or (
+        mission.top_ring == "auto" and ring_count(size, mission.ring_max_aspect) == 1
+        and side_spacing_deg(n_rings, n_uavs, float(mission.flight.static_revolutions), int(mission.image_budget))
+        <= float(mission.top_ring_max_spacing_deg))
     if wants_top and fixed_alt is None and n_rings < MAX_RINGS:
         top = top_ring_altitude_m(center, half, R, alts[-1], uav_dz, K, pitch, margin_px,
                                   float(mission.top_view_elevation_deg), float(mission.max_view_elevation_deg))
@@ -366,6 +372,16 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
         view_elevation_deg=float(view_elev),
         top_ring=top is not None,
     )
+
+
+def side_spacing_deg(n_rings: int, n_uavs: int, revolutions: float, image_budget: int) -> float:
+    """Azimuth between a static orbit's images on its ``n_rings`` rings once a shared top ring is added.
+
+    Each UAV flies ``revolutions`` × (``n_rings`` + 1/``n_uavs``) turns (:func:`ring_turns`) with
+    ``image_budget / n_uavs`` images spread evenly along them.
+    """
+    turns = n_rings + (1.0 / n_uavs if n_uavs > 1 else 1.0)
+    return 360.0 * revolutions * turns * n_uavs / max(image_budget, 1)
 
 
 def top_ring_altitude_m(center_m: np.ndarray, half_m: np.ndarray, radius_m: float, highest_ring_m: float,

@@ -17,6 +17,7 @@ from n3dr.planning.orbit import (
     plan_orbit,
     ring_count,
     ring_turns,
+    side_spacing_deg,
     static_orbit_views,
 )
 
@@ -165,6 +166,19 @@ def test_a_top_ring_sees_the_top_face_that_the_rings_cannot():
     assert outside
     d = plan.to_dict()
     assert d["top_ring"] is True and OrbitPlan.from_dict(d) == plan
+
+
+def test_a_small_budget_keeps_every_image_on_the_sides():
+    # 2 UAVs, one side ring + the shared top ring = 1.5 turns each: budget 90 puts the side ring's
+    # images 12 degrees apart (the limit), 89 a little more, 40 at 27 degrees (a sparse capture that
+    # SfM could not link in the fusion fixture) -> no top ring; "on" adds it whatever the budget
+    assert side_spacing_deg(1, 2, 1.0, 90) == pytest.approx(12.0)
+    assert side_spacing_deg(1, 1, 1.0, 90) == pytest.approx(8.0)  # one UAV flies the whole top ring
+    box = {"object_size_m": PRINTED, "object_centroid_m": (0.0, 0.0, 1.0)}
+    assert plan_orbit(_mission(**box, top_ring="auto", image_budget=90)).top_ring
+    assert not plan_orbit(_mission(**box, top_ring="auto", image_budget=89)).top_ring
+    assert not plan_orbit(_mission(**box, top_ring="auto", image_budget=40)).top_ring
+    assert plan_orbit(_mission(**box, top_ring="on", image_budget=40)).top_ring
 
 
 def test_no_top_ring_when_it_is_seen_fixed_or_three_rings():
