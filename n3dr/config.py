@@ -140,6 +140,18 @@ class MissionConfig(Section):
         35.0, ge=0.0, le=80.0,
         description="Auto altitude: the top ring is raised until the object's top is seen from this elevation, as far as the object's box still fits the image.",
     )
+    top_ring: Literal["auto", "on", "off"] = Field(
+        "auto",
+        description="Auto altitude: on adds a ring above the object (when fewer than 3 rings) from which its top face is seen at least top_view_elevation_deg and fits the image, if the rings cannot see it; auto: the same for objects no taller than ring_max_aspect x their width only (their top face is a large part of them); off: the rings only.",
+    )
+    top_ring_max_spacing_deg: float = Field(
+        12.0, gt=0.0, le=90.0,
+        description="top_ring = auto: added only when the image budget leaves the static orbit's other rings images at most this far apart (with fewer images every one goes to the sides: SfM needs the overlap).",
+    )
+    top_view_elevation_deg: float = Field(
+        8.0, ge=0.0, le=60.0,
+        description="top_ring = auto: the top face counts as seen when the highest ring looks down on its centre from at least this elevation.",
+    )
     fallback_orbit_radius_m: float = Field(
         1.0, gt=0.1, le=5.0, description="Auto radius before anything is known about the object (no object_size_m, no cloud yet), metres."
     )
