@@ -26,7 +26,7 @@ class FlightConfig(Section):
     )
     static_capture_spacing_deg: float | Literal["auto"] = Field(
         "auto",
-        description="Static orbit: arc between stored images, or auto: the UAVs' whole orbit (rings x 360 degrees each) spread evenly over the image budget.",
+        description="Static orbit: arc between stored images, or auto: the UAVs' whole orbit (rings x 360 degrees each; the shared top ring 360/n_uavs) spread evenly over the image budget.",
     )
     static_speed_mps: float = Field(0.25, gt=0.0, le=1.0, description="Static orbit: speed along the circle.")
     static_revolutions: float = Field(1.0, gt=0.0, le=3.0, description="Static orbit: turns per ring.")

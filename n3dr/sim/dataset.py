@@ -105,8 +105,9 @@ def render_orbit_capture(out_dir: Path, *, scene: str = "printed", n_images: int
     ``SESSION/orbit.json`` is written before the first image.
 
     UAV k starts at azimuth ``pi * k`` (the two UAVs opposite each other) and flies
-    ``revolutions`` counter-clockwise turns on every ring (lowest first), yaw locked on the object
-    centre (:func:`n3dr.planning.orbit.static_orbit_views`); frames are interleaved in capture order
+    ``revolutions`` counter-clockwise turns on every ring (lowest first; the shared top ring of
+    ``mission.top_ring``: 1/n_uavs of a turn each), yaw locked on the object centre
+    (:func:`n3dr.planning.orbit.static_orbit_views`); frames are interleaved in capture order
     (UAV k captures at ``T0 + j/rate + k/(rate*n_uavs)``).
 
     ``frames.jsonl``: ``pose`` is the *estimated* body pose (positioning noise, source =
