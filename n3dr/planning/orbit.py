@@ -348,6 +348,7 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
         alts = [fixed_alt + j * slab_h for j in range(n_rings)]
     alts = [float(min(MAX_ALTITUDE_M, max(MIN_ALTITUDE_M, a))) for a in alts]
     view_elev = math.degrees(math.atan2(alts[-1] - slab_z[-1], R))
+    fill = fill_fraction_at(math.hypot(R, alts[-1] - slab_z[-1]), slab_r, K)  # the slabs' rings, not the top ring
     top = None
     wants_top = mission.top_ring == "on" or (
         mission.top_ring == "auto" and ring_count(size, mission.ring_max_aspect) == 1
@@ -359,7 +360,6 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
     if top is not None:
         alts.append(top)
         view_elev = math.degrees(math.atan2(top - (center[2] + half[2]), R))
-    fill = fill_fraction_at(math.hypot(R, alts[-1] - slab_z[-1]), slab_r, K)
     return OrbitPlan(
         center_m=tuple(float(v) for v in center),  # type: ignore[arg-type]
         radius_m=float(R),

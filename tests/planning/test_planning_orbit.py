@@ -144,6 +144,7 @@ def test_a_top_ring_sees_the_top_face_that_the_rings_cannot():
     assert off.n_rings == 1 and not off.top_ring and off.view_elevation_deg < 2.0
     assert plan.n_rings == 2 and plan.top_ring
     assert plan.radius_m == off.radius_m and plan.ring_altitudes_m[0] == off.ring_altitudes_m[0]  # the sides' ring is kept
+    assert plan.fill_fraction == off.fill_fraction  # the fill is the side ring's
     z_top = 1.0 + 0.5 * PRINTED[2]
     elev = math.degrees(math.atan2(plan.ring_altitudes_m[1] - z_top, plan.radius_m))
     assert elev == pytest.approx(plan.view_elevation_deg, abs=1e-6)
