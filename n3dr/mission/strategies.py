@@ -4,7 +4,9 @@
   each ring of the orbit plan (lowest first, UAV i at +i·Δz), yaw locked on the object centre.
 * :class:`DynamicScan` — the closed loop: each :class:`~n3dr.planning.policies.UavPlan` (go-to path
   along the orbit to the region, then its slow orbit) replaces the previous one at once; while no
-  plan is new the UAV slow-orbits inside its current region (paper Section III-A).
+  plan is new the UAV slow-orbits inside its current region (paper Section III-A). With several
+  rings a plan's first go-to climbs or descends to its ring (``UavPlan.ring``), and the slow orbit
+  stays on it.
 """
 
 from __future__ import annotations
@@ -44,8 +46,18 @@ class StaticOrbit:
                 await pilot.go_to(wp, leg_s)
                 pilot._check_airworthy()
 
-    def set_plan(self, uav: int, plan: Any) -> None:  # the static orbit ignores the planner
-        return None
+    def set_plan(self, uav: int, plan: Any, *, keep_same: bool = False) -> bool:  # the static orbit ignores the planner
+        return False
+
+
+SAME_GOAL_M = 0.02
+"""Two plans with goals this close (same region and ring) are the same plan (:meth:`DynamicScan.set_plan`)."""
+
+
+def same_plan(a: Any, b: Any) -> bool:
+    """Same region, ring and goal within :data:`SAME_GOAL_M`."""
+    return (a.region == b.region and getattr(a, "ring", 0) == getattr(b, "ring", 0)
+            and math.dist(a.position_m, b.position_m) <= SAME_GOAL_M)
 
 
 class DynamicScan:
@@ -58,10 +70,20 @@ class DynamicScan:
         self.events = [asyncio.Event() for _ in range(n_uavs)]
         self.current: list[Any] = [None] * n_uavs
 
-    def set_plan(self, uav: int, plan: Any) -> None:
-        """Newest plan wins: the pilot leaves whatever it flies for it at once."""
+    def set_plan(self, uav: int, plan: Any, *, keep_same: bool = False) -> bool:
+        """Newest plan wins: the pilot leaves whatever it flies for it at once — unless ``keep_same``
+        and it is the plan the UAV flies already (same region, ring and goal within ``SAME_GOAL_M``,
+        none newer pending): then the UAV goes on with it (returns False). The daemon keeps it while
+        the live model has not grown since the plan was sent: re-sending it would only restart the
+        same path and cut the slow orbit short at its start (measured in the crashed-UAV fault test:
+        with the model stuck at 9 registered, a merge every 3–10 s re-sent UAV 0 the same goal twelve
+        times, and its images alternated between the same two spots of the slow orbit's first half)."""
+        cur = self.current[uav]
+        if keep_same and self.plans[uav] is None and cur is not None and same_plan(cur, plan):
+            return False
         self.plans[uav] = plan
         self.events[uav].set()
+        return True
 
     def _local_slow_orbit(self, pilot: Pilot) -> list[Any]:
         from n3dr.planning.waypoints import (
@@ -73,7 +95,8 @@ class DynamicScan:
         g = self.geom
         pos = np.asarray(pilot.position() or (0.0, 0.0, pilot.s.altitude_m))
         az = orbit_azimuth(pos, g)
-        z = pilot.s.altitude_m
+        cur = self.current[pilot.index]
+        z = pilot.s.altitude_m if cur is None else float(cur.position_m[2])  # the ring it flies now
         amp = slow_orbit_amplitude(g, [az], [z], self.limits)[0]
         return slow_orbit_waypoints(g, az, amp, z, self.centroid, self.limits)
 
@@ -86,8 +109,9 @@ class DynamicScan:
                 hold = self._local_slow_orbit(pilot)
             else:
                 self.current[i] = plan
-                self.journal.journal_event("waypoint", uav=i, region=plan.region, position_m=[round(v, 3) for v in plan.position_m],
-                                           yaw_rad=round(plan.yaw_rad, 3), segments=len(plan.path), duration_s=round(plan.duration_s, 2))
+                self.journal.journal_event("waypoint", uav=i, region=plan.region, ring=getattr(plan, "ring", 0),
+                                           position_m=[round(v, 3) for v in plan.position_m], yaw_rad=round(plan.yaw_rad, 3),
+                                           segments=len(plan.path), duration_s=round(plan.duration_s, 2))
                 preempted = False
                 for wp in plan.path:
                     if await pilot.go_to((*wp.position_m, wp.yaw_rad), max(wp.duration_s, 0.1), wake_on=ev):

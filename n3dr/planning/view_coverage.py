@@ -60,6 +60,14 @@ from n3dr.planning.coverage import (
     visibility,
 )
 
+ARC_SLACK_DEG = 1.5
+"""A gap between capture azimuths up to this much wider than the arc rule's allows still counts as
+closed. The novel-view capture rule skips frames within ``capture_spacing_deg`` (16°) of the UAV's
+own images, so a hole just over the per-UAV gap (32° = 2 × 16°) has a window of (gap − 32°) where a
+frame may be stored — narrower than one frame step of the slow orbit (8 cm/s at 5 fps: 1.4° on the
+0.66 m orbit). Measured (session 23, printed, seed 0, budget 100): a 32.25° hole in region 1 was
+never filled; algorithm1 waited there from 57 s to the 150 s time limit, 18 images more."""
+
 
 @dataclass(frozen=True)
 class ViewCoverage:
@@ -118,6 +126,19 @@ def seen_mask(points_m: np.ndarray, normals: np.ndarray, own_region: np.ndarray,
     return out
 
 
+def capture_rings(capture_centers_m: np.ndarray, geom: OrbitGeometry, uavs: np.ndarray | None = None) -> np.ndarray:
+    """(C,) the ring of the orbit plan each capture position (C, 3) was taken on: the ring of its UAV
+    (``uavs`` (C,)) whose altitude (Δz included) is nearest its height; without the UAVs a 1-D k-means
+    of the heights from the ring altitudes (:func:`ring_of`). All 0 with one ring."""
+    cams = np.asarray(capture_centers_m, dtype=float).reshape(-1, 3)
+    if geom.n_rings == 1 or not len(cams):
+        return np.zeros(len(cams), dtype=int)
+    if uavs is None or len(uavs) != len(cams):
+        return ring_of(cams, list(geom.rings_m))
+    alt = np.array([[geom.cell_altitude_m(int(u), j) for j in range(geom.n_rings)] for u in uavs])
+    return np.argmin(np.abs(cams[:, 2:3] - alt), axis=1)
+
+
 def hull_view_coverage(box_center_m: np.ndarray, half_m: np.ndarray, centroid_m: np.ndarray, geom: OrbitGeometry,
                        camera_centers_m: np.ndarray, *, max_incidence_deg: float, min_cameras: int, own_cameras: int,
                        min_spread_deg: float, spacing_m: float = 0.015, max_points: int = 4000) -> ViewCoverage:
@@ -171,7 +192,7 @@ def arc_coverage(capture_centers_m: np.ndarray, centroid_m: np.ndarray, geom: Or
     out = np.empty(geom.regions)
     for k in range(geom.regions):
         d = _arc_distance_deg(_region_arc(geom, k, step_deg), az)
-        out[k] = float(np.mean(d <= 0.5 * max_gap_deg + 1e-9))
+        out[k] = float(np.mean(d <= 0.5 * (max_gap_deg + ARC_SLACK_DEG) + 1e-9))
     return out
 
 
@@ -215,7 +236,7 @@ def arc_hold_azimuths(groups: list[tuple[np.ndarray, float]], centroid_m: np.nda
             cams = cams[np.isfinite(cams).all(axis=1)]
             if gap <= 0:
                 continue
-            e = _arc_distance_deg(arc, azimuths(cams, centroid_m) if len(cams) else np.zeros(0)) - 0.5 * gap
+            e = _arc_distance_deg(arc, azimuths(cams, centroid_m) if len(cams) else np.zeros(0)) - 0.5 * (gap + ARC_SLACK_DEG)
             if np.mean(e <= 1e-9) < 0.5:  # most of the arc unsampled by this group: fly it from the middle
                 empty = True
             else:
