@@ -470,12 +470,8 @@ def decide(
         view = view_scores(prep, settings, inp)
         seen = None if view is None else view.fraction
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
-        uavs = None if cams is None else _view_uavs(inp, len(cams))
-        index = {st.uav: i for i, st in enumerate(states)}  # captures of a UAV no longer flying: −1
-        cam_uav = None if uavs is None else np.array([index.get(int(v), -1) for v in uavs], dtype=int)
         cells = ring_cells(g, len(states), ratio_s, seen, cams, cam_rings, c,
-                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg,
-                           capture_uav=cam_uav, view_max_ring_gap_deg=settings.view_max_ring_gap_deg)
+                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg)
         covered, photographed = cells.covered.all(axis=0), cells.photographed.all(axis=0)
         arc = None if cells.arc is None else cells.arc.min(axis=0)
         terminate = bool(covered.all())

@@ -12,12 +12,10 @@ geometric coverage). With J > 1 rings the arc half of the stop rule is therefore
   (:func:`~n3dr.planning.view_coverage.capture_rings`);
 * a_jk: the arc rule on ring j's captures alone (every UAV together, gap ``view_max_gap_deg``), so
   every ring has to be flown along every region's arc without a hole above 24°. The per-UAV gap
-  (``view_max_ring_gap_deg``, 32°) applies on the **lowest ring** only: surfaces that face down (the
-  printed block's engraved letters' ceilings) are seen from its UAV altitudes alone (measured,
-  printed with its top ring, seed 0, budget 100, without it: 49 images, 0.815 geometric coverage
-  = 97.9 % of static's); the higher rings' views are spread vertically by the rings themselves
-  (static's images of the tall scene, thinned to every 5th per UAV and ring — 20 images — keep its
-  0.928 geometric coverage; one ring alone gives 0.72–0.76);
+  (``view_max_ring_gap_deg``) stays a one-ring rule: there the UAVs' Δz is the only vertical spread
+  of the views, with rings the rings give it (static's images of the tall scene, thinned to every
+  5th per UAV and ring — 20 images — keep its 0.928 geometric coverage; one ring alone gives
+  0.72–0.76);
 * S_k (the SfM's points) and f_k (the view rule on the region's hull, every camera of its sector
   whatever its ring) stay per region, shared by its cells. (A view rule per cell — own cameras on
   the cell's ring, hull samples by the ring that views them best — was tried first: the top ring
@@ -84,8 +82,7 @@ class RingCells:
 
 def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.ndarray | None,
                captures_m: np.ndarray | None, capture_ring: np.ndarray | None, centroid_m: np.ndarray, *,
-               view_min_fraction: float, view_max_gap_deg: float, capture_uav: np.ndarray | None = None,
-               view_max_ring_gap_deg: float = 0.0) -> RingCells:
+               view_min_fraction: float, view_max_gap_deg: float) -> RingCells:
     """The cell rule of the module docstring.
 
     Args:
@@ -93,10 +90,6 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         seen: (R,) f_k (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) or None (view rule
             off or no captures: then only S_k counts, as without rings).
         captures_m, capture_ring: (C, 3) where the images were taken and (C,) their rings (the arc rule).
-        capture_uav: (C,) the index (into the planner's UAV states) of the UAV that took each capture,
-            −1 for one no longer flying; with it and ``view_max_ring_gap_deg`` > 0 (and two UAVs or
-            more) the lowest ring's cells also need each UAV's own captures there without a gap above
-            ``view_max_ring_gap_deg`` (the one-ring rule, on the lowest ring only).
     """
     j_n, r_n = geom.n_rings, geom.regions
     ratio_s = np.asarray(ratio_s, dtype=float)
@@ -104,7 +97,6 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
     if seen is not None:
         seen = np.broadcast_to(np.asarray(seen, dtype=float), (j_n, r_n)).copy()
         ratio = np.minimum(ratio, seen / view_min_fraction)
-    ratio_u = np.broadcast_to(ratio, (n_uavs, j_n, r_n)).copy()  # what each UAV can add there
     arc = holds = None
     if seen is not None and view_max_gap_deg > 0 and captures_m is not None:
         cams = np.asarray(captures_m, dtype=float).reshape(-1, 3)
@@ -112,33 +104,16 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         arc = np.stack([arc_coverage(cams[ring == j], centroid_m, geom, view_max_gap_deg) for j in range(j_n)])
         hold_jr = np.stack([arc_hold_azimuths([(cams[ring == j], view_max_gap_deg)], centroid_m, geom) for j in range(j_n)])
         holds = np.broadcast_to(hold_jr.T[None], (n_uavs, r_n, j_n)).copy()
-        ratio = np.minimum(ratio, _hole(arc))
-        ratio_u = np.minimum(ratio_u, _hole(arc)[None])
-        if capture_uav is not None and view_max_ring_gap_deg > 0 and n_uavs > 1:
-            uav = np.asarray(capture_uav, dtype=int)
-            low = [cams[(ring == 0) & (uav == i)] for i in range(n_uavs)]
-            own = np.stack([arc_coverage(c_i, centroid_m, geom, view_max_ring_gap_deg) for c_i in low])  # (U, R)
-            arc[0] = np.minimum(arc[0], own.min(axis=0))
-            ratio[0] = np.minimum(ratio[0], _hole(own).min(axis=0))
-            ratio_u[:, 0] = np.minimum(ratio_u[:, 0], _hole(own))
-            for i, c_i in enumerate(low):
-                holds[i, :, 0] = arc_hold_azimuths([(cams[ring == 0], view_max_gap_deg), (c_i, view_max_ring_gap_deg)],
-                                                   centroid_m, geom)
+        ratio = np.minimum(ratio, np.where(arc >= 1.0 - 1e-9, 1.0, arc))
     covered = ratio >= 1.0
     photographed = np.zeros((j_n, r_n), bool) if seen is None else seen >= view_min_fraction
     if arc is not None:
         photographed &= arc >= 1.0 - 1e-9
-    # worst first: cells still to photograph (by ratio, for the UAV that can fill them), then those
-    # photographed and waiting for the SfM's points (flying there adds no image), then the covered ones
-    need = np.where(covered[None], 2.0 + np.minimum(ratio, 1e6)[None],
-                    np.where(photographed[None], 1.0 + ratio_s[None, None, :], ratio_u))  # (U, J, R)
+    # worst first: cells still to photograph (by ratio), then those photographed and waiting for the
+    # SfM's points (flying there adds no image), then the covered ones
+    need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s[None, :], ratio))
     return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed,
-                     need=np.transpose(need, (0, 2, 1)).copy(), holds=holds)
-
-
-def _hole(arc: np.ndarray) -> np.ndarray:
-    """a as a coverage ratio: 1 once the arc has no hole (up to rounding)."""
-    return np.where(arc >= 1.0 - 1e-9, 1.0, arc)
+                     need=np.broadcast_to(need.T[None], (n_uavs, r_n, j_n)).copy(), holds=holds)
 
 
 def least_flown_rings(geom: OrbitGeometry, captures_m: np.ndarray | None, capture_ring: np.ndarray | None,

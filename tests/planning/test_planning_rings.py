@@ -197,25 +197,3 @@ def test_the_pilot_climbs_to_the_decisions_ring(tall) -> None:
     assert all(t[2] == pytest.approx(z1) for t in pilot.targets)
     wp = [f for e, f in journal.events if e == "waypoint"]
     assert wp and wp[0]["ring"] == 1 and wp[0]["position_m"][2] == pytest.approx(z1, abs=1e-3)
-
-
-def test_each_uav_samples_the_lowest_ring_but_not_the_higher_ones(tall) -> None:
-    """The per-UAV gap (32°) holds on the lowest ring only: UAV 1 flew only half of ring 0 (UAV 0
-    all of it, so the ring's pooled arc is complete) — regions 2 and 3 of ring 0 are still to
-    photograph, and UAV 1 is sent to one of them, on ring 0; UAV 1 flying only half of ring 1 is fine."""
-    cams, uavs = _flown([0, 1])
-    u = np.asarray(uavs)
-    az = np.degrees(np.arctan2(cams[:, 1], cams[:, 0])) % 360.0
-    s = _settings()
-    states = opposing_starts(s.geom, 2)
-    ring1_half = ~((u == 1) & (cams[:, 2] > 0.7) & (az > 180.0))
-    d1 = decide(CoverageInput(_sfm(tall, cams[ring1_half], 7), capture_centers_m=cams[ring1_half],
-                              capture_uavs=tuple(u[ring1_half])), states, s)
-    assert d1.terminate, [(c.ring, c.region, c.arc) for c in d1.cells]
-    ring0_half = ~((u == 1) & (cams[:, 2] < 0.5) & (az > 180.0))
-    d0 = decide(CoverageInput(_sfm(tall, cams[ring0_half], 7), capture_centers_m=cams[ring0_half],
-                              capture_uavs=tuple(u[ring0_half])), states, s)
-    todo = sorted((c.ring, c.region) for c in d0.cells if not c.photographed)
-    assert todo == [(0, 2), (0, 3)], [(c.ring, c.region, c.arc) for c in d0.cells]
-    p1 = next(p for p in d0.plans if p.uav == 1)
-    assert p1.region in (2, 3) and p1.ring == 0
