@@ -15,7 +15,9 @@ geometric coverage). With J > 1 rings the arc half of the stop rule is therefore
   (``view_max_ring_gap_deg``) stays a one-ring rule: there the UAVs' Δz is the only vertical spread
   of the views, with rings the rings give it (static's images of the tall scene, thinned to every
   5th per UAV and ring — 20 images — keep its 0.928 geometric coverage; one ring alone gives
-  0.72–0.76);
+  0.72–0.76). Measured with it on the lowest ring as well (5e1e07b, reverted; seed 0, budget 100):
+  tall 70 images instead of 46 for the same 0.928, printed with its top ring 61 images (80 % of
+  static's) and 0.825 instead of 49 (64 %) and 0.815;
 * S_k (the SfM's points) and f_k (the view rule on the region's hull, every camera of its sector
   whatever its ring) stay per region, shared by its cells. (A view rule per cell — own cameras on
   the cell's ring, hull samples by the ring that views them best — was tried first: the top ring
