@@ -144,9 +144,9 @@ class MissionDaemon:
         self.decisions: list[dict[str, Any]] = []
         self.loop_latencies_s: list[float] = []
         self.plans_kept = 0
+        """Decisions whose plan for a UAV was the one it flew already (not re-sent: ``DynamicScan.set_plan``)."""
         self._sent_at_reg: dict[int, int] = {}
         """Registered images of the live model when each UAV's current plan was sent."""
-        """Decisions whose plan for a UAV was the one it flew already (not re-sent: ``DynamicScan.set_plan``)."""
         self.last_decision: Any = None
         self.events: list[tuple[int, str]] = []
         self.n_events = 0

@@ -12,6 +12,7 @@ from collections.abc import Callable
 import numpy as np
 
 from n3dr.geometry import yaw_towards
+from n3dr.planning.orbit import static_spacing_rad  # noqa: F401  (the daemon's static capture spacing)
 
 Waypoint4 = tuple[float, float, float, float]
 """``(x_m, y_m, z_m, yaw_rad)``."""
@@ -46,16 +47,6 @@ def clamp_to_fence(position_m: tuple[float, float, float], lo_m: tuple[float, fl
     """``(clamped position, was_clamped)``: every setpoint is held inside the geofence box."""
     c = tuple(min(max(float(v), lo), hi) for v, lo, hi in zip(position_m, lo_m, hi_m, strict=True))
     return c, any(abs(a - b) > 1e-9 for a, b in zip(c, position_m, strict=True))  # type: ignore[return-value]
-
-
-def static_spacing_rad(n_uavs: int, turns: float, revolutions: float, image_budget: int) -> float:
-    """Arc between two stored images of the static orbit: the UAVs' whole orbit spread over the budget.
-
-    ``turns``: the turns one UAV flies per revolution, all rings together
-    (``sum(n3dr.planning.orbit.ring_turns(plan, n_uavs))``; the number of rings without a top ring).
-    """
-    total = 2 * math.pi * revolutions * turns * n_uavs
-    return max(math.radians(1.0), total / max(image_budget, 1))
 
 
 def moved_enough(last: tuple[tuple[float, float, float], float] | None, now: tuple[tuple[float, float, float], float],

@@ -374,14 +374,24 @@ def plan_orbit(mission: Any, *, cloud_m: np.ndarray | None = None) -> OrbitPlan:
     )
 
 
+def static_spacing_rad(n_uavs: int, turns: float, revolutions: float, image_budget: int) -> float:
+    """Arc between two stored images of the static orbit: the UAVs' whole orbit spread over the budget.
+
+    ``turns``: the turns one UAV flies per revolution, all rings together
+    (``sum(ring_turns(plan, n_uavs))``; the number of rings without a top ring). At least 1°.
+    """
+    total = 2 * math.pi * revolutions * turns * n_uavs
+    return max(math.radians(1.0), total / max(image_budget, 1))
+
+
 def side_spacing_deg(n_rings: int, n_uavs: int, revolutions: float, image_budget: int) -> float:
-    """Azimuth between a static orbit's images on its ``n_rings`` rings once a shared top ring is added.
+    """Azimuth (degrees) between a static orbit's images on its ``n_rings`` rings once a shared top ring is added.
 
     Each UAV flies ``revolutions`` × (``n_rings`` + 1/``n_uavs``) turns (:func:`ring_turns`) with
-    ``image_budget / n_uavs`` images spread evenly along them.
+    ``image_budget / n_uavs`` images spread evenly along them (:func:`static_spacing_rad`).
     """
     turns = n_rings + (1.0 / n_uavs if n_uavs > 1 else 1.0)
-    return 360.0 * revolutions * turns * n_uavs / max(image_budget, 1)
+    return math.degrees(static_spacing_rad(n_uavs, turns, revolutions, image_budget))
 
 
 def top_ring_altitude_m(center_m: np.ndarray, half_m: np.ndarray, radius_m: float, highest_ring_m: float,
