@@ -236,7 +236,13 @@ class FrameRecorder:
         if not forced and self.ring_change_tolerance_m is not None and pilot.state == PilotState.SCAN \
                 and pilot.target is not None and abs(pos[2] - pilot.target[2]) > self.ring_change_tolerance_m:
             return self._skip_run(uav, "between_rings")
-        if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, self.spacing_rad):
+        # stall valve (dynamic policies): with no image stored for STALL_S the spacing halves, so a UAV
+        # held in an arc hole narrower than twice the spacing from its last image can fill it (measured:
+        # a 29.7° hole on printed's side ring, the UAV's last image 14.6° from where its slow orbit
+        # turned, 16° spacing: nothing stored for 70 s, the mission ended on its time limit)
+        spacing = 0.5 * self.spacing_rad if self.novel_only and pilot.state == PilotState.SCAN and self.stalled() \
+            else self.spacing_rad
+        if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, spacing):
             return self._skip(uav, "spacing")
         if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
                 and revisits(self._stored_m[uav], pos, self.radius_m, self.spacing_rad):
