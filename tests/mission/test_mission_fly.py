@@ -153,7 +153,9 @@ def test_dynamic_two_uav_mission_terminates_by_coverage_before_its_budget(sessio
             assert abs(np.arctan2(-y, -x) - p["yaw_rad"]) % (2 * np.pi) < 0.05 or abs(abs(np.arctan2(-y, -x) - p["yaw_rad"]) - 2 * np.pi) < 0.05
     for k in (0, 1):
         assert _transitions(events, k)[-1] == "landed"
-    assert any(e["event"] == "sfm_update" and e["trigger"] in ("section", "last_image") for e in events)
+    # a merge triggered from the pose feed: a section left, a section's last image, or (since stop 22) a
+    # run's end predicted from the pose feed — which takes most merges, so a mission may have no other
+    assert any(e["event"] == "sfm_update" and e["trigger"] in ("section", "last_image", "run_end") for e in events)
     _check_last_image_triggers(session, events, min_right=0.5, min_flagged=0.5)
     # frames in a region the latest decision has covered are not stored (the budget goes to the rest);
     # the 3 s no-image valve may let a few through
