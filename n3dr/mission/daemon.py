@@ -10,6 +10,12 @@ plans for the pilots, yaw locked on the object), the watchdog (budget, time limi
 the status task. Queues: telemetry drop-oldest (``UavLink``), camera frames bounded with counted,
 journaled drops, stored frames and clouds bounded by the image budget / one slot.
 
+Where the tasks live: the per-UAV side (pilot callbacks, pre-flight check, pose feed, OptiTrack
+forwarder) in :class:`~n3dr.mission.uav_tasks.UavTasks`, the closed loop (SfM feed, merges,
+planner, the covered-cell capture skip) in :class:`~n3dr.mission.loop.ClosedLoop`; this module
+composes them (both are mixins of :class:`MissionDaemon`) with the watchdog, the status task, the
+TaskGroup and the mission's outcome and summary.
+
 The mission ends when the planner reports every region covered (dynamic policies), the static
 orbit is flown, the image budget is used, the time limit passes or no UAV is left flying; then
 every UAV returns to its start spot and lands. Ctrl-C (``interrupt``) lands every UAV where it is;
@@ -25,26 +31,24 @@ import inspect
 import math
 import sys
 import time
-from collections import deque
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 from n3dr.config import N3drConfig
 from n3dr.link.aideck import ImageStream
-from n3dr.link.crazyflie import SUPERVISOR_IS_CRASHED, SUPERVISOR_IS_TUMBLED, UavLink
+from n3dr.link.crazyflie import UavLink
 from n3dr.link.hub import PoseHistory
 from n3dr.mission.geometry import (
-    as_points,
-    cloud_extent_xy,
     section_of,
     start_azimuth,
     static_spacing_rad,
 )
-from n3dr.mission.pilot import CAPTURING, Pilot, PilotSettings, PilotState
-from n3dr.mission.recorder import FrameRecorder, StoredFrame, cancel_requested
+from n3dr.mission.loop import ClosedLoop, _warm_up
+from n3dr.mission.pilot import Pilot, PilotSettings, PilotState
+from n3dr.mission.recorder import FrameRecorder, StoredFrame
 from n3dr.mission.results import COMPLETED, MissionResult, UavView
 from n3dr.mission.strategies import DynamicScan, StaticOrbit
+from n3dr.mission.uav_tasks import UavTasks, _quiet
 from n3dr.session import JsonlWriter, Session
 
 if sys.version_info >= (3, 11):
@@ -57,7 +61,7 @@ RING_CHANGE_TOLERANCE_M = 0.05
 taken on the way to another ring and skipped (``FrameRecorder.ring_change_tolerance_m``)."""
 
 
-class MissionDaemon:
+class MissionDaemon(ClosedLoop, UavTasks):
     """Compose links, streams, SfM and the coverage manager; see the module docstring."""
 
     def __init__(self, config: N3drConfig, session: Session, *, cache_dir: Path, status: Any | None = None) -> None:
@@ -183,14 +187,6 @@ class MissionDaemon:
             return 0
         return min(range(g.n_rings), key=lambda j: min(abs(position_m[2] - g.cell_altitude_m(i, j)) for i in range(len(self.uavs))))
 
-    def _in_covered_region(self, position_m: tuple[float, float, float]) -> bool:
-        """Skip a scan frame here (``mission.flight.capture_in_covered_regions`` off): its region is covered
-        — unless no UAV stored an image for 3 s (every UAV waiting in a covered region: without new
-        images no merge, so no new plan, would come)."""
-        if not self.covered_cells or (self.region_of(position_m), self.ring_of(position_m)) not in self.covered_cells:
-            return False
-        return not self.recorder.stalled()
-
     def event(self, text: str) -> None:
         """A line for the dashboard's event log (the journal has the full record)."""
         self.n_events += 1
@@ -227,239 +223,6 @@ class MissionDaemon:
             for lk in self.links:
                 if lk._cf is not None:
                     asyncio.ensure_future(_quiet(lk.emergency_stop()))
-
-    # ------------------------------------------------------------------ pilot callbacks
-    def _on_state(self, pilot: Pilot, old: PilotState, new: PilotState) -> None:
-        v = self.views[pilot.index]
-        v.state, v.reason = new.value, pilot.reason
-        self.event(f"{pilot.name}: {old.value} → {new.value}" + (f" ({pilot.reason})" if pilot.reason else ""))
-        if new != PilotState.SCAN and self.manager is not None:
-            self.manager.remove_uav(pilot.index)
-        if new == PilotState.SCAN and self.sfm is not None:  # the bootstrap images: a first model now
-            asyncio.ensure_future(_quiet(self.sfm.merge_now("bootstrap")))
-        if new in (PilotState.LOST, PilotState.CRASHED, PilotState.GROUNDED):
-            self.session.journal_event("fault", uav=pilot.index, kind=new.value, reason=pilot.reason)
-
-    async def _capture(self, pilot: Pilot, kind: str) -> bool:
-        fut = self.recorder.request(pilot.index, kind)
-        try:
-            return await asyncio.wait_for(fut, 3.0)
-        except asyncio.TimeoutError:
-            self.session.journal_event("capture_missed", uav=pilot.index, kind=kind, reason="no frame within 3 s")
-            return False
-
-    async def _preflight(self, pilot: Pilot) -> str | None:
-        """Estimator converged, battery above the take-off threshold, camera streams and sees something."""
-        f, lk, i = self.f, pilot.link, pilot.index
-        t_end = time.monotonic() + f.preflight_timeout_s
-        t_start = time.monotonic()
-        while True:
-            t = lk.latest
-            cam = self.recorder.counts[i]
-            var_ok = t is not None and t.var_max_m2 is not None and t.var_max_m2 < f.estimator_max_var_m2
-            frame_ok = cam.t_last_frame_mono is not None and cam.t_last_frame_mono >= t_start
-            if var_ok and frame_ok and t is not None and t.vbat_v is not None:
-                break
-            if time.monotonic() > t_end:
-                if t is None:
-                    return f"no telemetry within {f.preflight_timeout_s:.0f} s"
-                if not var_ok:
-                    return f"estimator not converged (position variance {t.var_max_m2} m² ≥ {f.estimator_max_var_m2} m²)"
-                if not frame_ok:
-                    return f"camera: no image from {self.uavs[i].aideck_host}:{self.uavs[i].aideck_port} within {f.preflight_timeout_s:.0f} s"
-                return "no battery reading"
-            await pilot.wait(0.1)
-        if t.supervisor_info is not None and t.supervisor_info & (SUPERVISOR_IS_CRASHED | SUPERVISOR_IS_TUMBLED):
-            return "supervisor reports crashed or tumbled"
-        if self.mocap is not None:
-            b = self.mocap.bodies[i]
-            if b.rate_hz < f.mocap_min_rate_hz:
-                return (f"OptiTrack: rigid body {b.name!r} forwarded at {b.rate_hz:.0f} Hz < {f.mocap_min_rate_hz:.0f} Hz"
-                        if b.latest is not None else f"OptiTrack: rigid body {b.name!r} not in the stream")
-        if t.vbat_v < f.takeoff_min_battery_v:
-            return f"battery {t.vbat_v:.2f} V below the take-off threshold {f.takeoff_min_battery_v:.2f} V"
-        if cam.std_last is not None and cam.std_last <= f.camera_min_std:
-            return f"camera sees a nearly uniform image (pixel std {cam.std_last:.1f} ≤ {f.camera_min_std:.1f}): covered, blind or facing nothing"
-        self.session.journal_event("preflight_ok", uav=i, vbat_v=round(t.vbat_v, 3), var_m2=t.var_max_m2,
-                                   camera_std=None if cam.std_last is None else round(cam.std_last, 1))
-        return None
-
-    def _on_stored(self, fr: StoredFrame) -> None:
-        self.capture_positions.append(tuple(float(v) for v in fr.prior_m))
-        self.capture_uavs.append(int(fr.uav))
-        try:
-            self._stored.put_nowait(fr)
-        except asyncio.QueueFull:  # cannot happen: the queue holds the whole budget
-            self.session.journal_event("sfm_skip", file=fr.key, what="image", reason="SfM feed queue full")
-
-    # ------------------------------------------------------------------ tasks
-    async def _pose_feed(self, i: int) -> None:
-        pilot, lk, hist, f, m = self.pilots[i], self.links[i], self.histories[i], self.f, self.m
-        await pilot.connected.wait()  # the pilot started the telemetry
-        last_section: int | None = None
-        low_since: float | None = None
-        next_rec = 0.0
-        window: deque[float] = deque()
-        from n3dr.planning.assignment import UavState
-
-        while not (self.stopping or cancel_requested()):  # 3.11's wait_for can swallow a cancellation
-            try:
-                s = await asyncio.wait_for(lk.telemetry.get(), f.telemetry_timeout_s)
-            except asyncio.TimeoutError:
-                if not pilot.done:
-                    pilot.fault(PilotState.LOST, f"no telemetry for {f.telemetry_timeout_s:.1f} s (link lost)")
-                continue
-            if lk.link_lost.is_set() and not pilot.done:
-                pilot.fault(PilotState.LOST, f"link lost: {lk.link_lost_reason}")
-            hist.add(s)
-            window.append(s.t_mono)
-            while window and s.t_mono - window[0] > 1.0:
-                window.popleft()
-            self.views[i].tel_rate_hz = float(len(window))
-            self.views[i].telemetry = s
-            self.views[i].target = pilot.target
-            if not s.is_finite:
-                continue
-            sec = self.section_of(s.position_m)
-            self.views[i].region = self.region_of(s.position_m)
-            if sec != last_section and pilot.state in CAPTURING and self.sfm is not None:
-                self.sfm.note_section(i, sec, s.t_mono)
-            last_section = sec
-            self.recorder.watch_run(i, pilot.state, s.position_m, s.t_mono, hist)  # a run's end, seen coming
-            if pilot.state == PilotState.SCAN and self.manager is not None:
-                self.manager.update_uav(UavState(i, s.position_m, s.yaw_rad))
-            if pilot.airborne and pilot.state not in (PilotState.RETURN, PilotState.LAND) and s.vbat_v is not None:
-                if s.vbat_v < m.battery_land_v:
-                    low_since = low_since if low_since is not None else s.t_mono
-                    if s.t_mono - low_since >= f.battery_low_hold_s and pilot.return_reason is None:
-                        why = f"battery low ({s.vbat_v:.2f} V < {m.battery_land_v:.2f} V)"
-                        self.session.journal_event("fault", uav=i, kind="battery_low", reason=why)
-                        pilot.request_return(why)
-                else:
-                    low_since = None
-            if pilot.airborne and s.supervisor_info is not None and s.supervisor_info & (SUPERVISOR_IS_CRASHED | SUPERVISOR_IS_TUMBLED):
-                pilot.fault(PilotState.CRASHED, "supervisor reports crashed or tumbled")
-            if s.t_mono >= next_rec:
-                next_rec = s.t_mono + 1.0 / f.telemetry_record_hz
-                self._telemetry.append({"t": time.time(), "uav": i, "state": pilot.state.value,
-                                        "position_m": [round(v, 4) for v in s.position_m], "yaw_rad": round(s.yaw_rad, 4),
-                                        "vbat_v": s.vbat_v, "supervisor": s.supervisor_info})
-
-    async def _mocap_forward(self, i: int) -> None:
-        await self.pilots[i].connected.wait()
-        await self.mocap.forward(i, self.links[i])
-
-    def _check_mocap(self) -> None:
-        now = time.monotonic()
-        for i, p in enumerate(self.pilots):
-            b = self.mocap.bodies[i]
-            if p.airborne and p.abort_reason is None and b.age_s(now) > self.f.mocap_stale_s:
-                why = (f"OptiTrack stream stale: no pose of {b.name!r} for {b.age_s(now):.1f} s" if b.latest is not None
-                       else f"OptiTrack: no pose of {b.name!r}")
-                self.session.journal_event("fault", uav=i, kind="mocap_stale", reason=why)
-                p.request_abort(why)  # no position source: land where it is
-
-    async def _sfm_feed(self) -> None:
-        from n3dr.nearrt.pipeline import Frame
-
-        extended = "prior_T_world_cam" in inspect.signature(Frame).parameters  # interface 2 (#11)
-        while True:
-            fr = await self._stored.get()
-            kw: dict[str, Any] = ({"prior_T_world_cam": fr.prior_T_world_cam, "prior_source": fr.prior_source}
-                                  if extended else {})
-            self._submitting = True
-            try:
-                await self.sfm.submit(Frame(fr.key, fr.path, fr.uav, fr.section, fr.camera, fr.prior_m, **kw))
-            finally:
-                self._submitting = False
-            if fr.last_of_section:  # merge the section now, not when the pose feed sees the crossing later
-                self.sfm.note_last_image(fr.uav, min_images=self._last_image_min)
-            self._flush_run_ends()
-
-    def _on_run_end(self, uav: int) -> None:
-        self._run_ended.add(uav)
-        self._flush_run_ends()
-
-    def _flush_run_ends(self) -> None:
-        """Merge the images of UAVs whose run ended, once every stored image is submitted."""
-        if self._submitting or not self._stored.empty() or self.sfm is None:
-            return
-        for uav in sorted(self._run_ended):
-            self.sfm.note_last_image(uav, min_images=1, trigger="run_end")  # nothing more is coming from it
-        self._run_ended.clear()
-
-    async def _merges(self) -> None:
-        from n3dr.planning.adapter import sfm_update
-
-        while True:
-            mo = await self.sfm.next_merge()
-            t_last_in = time.monotonic() - mo.latency_s
-            rec = {"iteration": mo.iteration, "num_reg": mo.num_reg, "num_images": mo.num_images,
-                   "num_points": mo.num_points, "latency_s": round(mo.latency_s, 3), "trigger": mo.trigger}
-            self.merges.append(rec)
-            self.event(f"SfM merge {mo.iteration}: {mo.num_reg}/{mo.num_images} registered, {mo.num_points} points, {mo.latency_s:.1f} s")
-            ply = Path(mo.out_dir) / "points.ply"
-            if mo.num_reg == 0 or not ply.exists():
-                continue
-            try:
-                inp = await asyncio.to_thread(sfm_update, mo.out_dir, mo.iteration)
-            except Exception as e:  # an unreadable cloud: journaled, the loop goes on
-                self.session.journal_event("planning_error", iteration=mo.iteration, error=f"{type(e).__name__}: {e}"[:200])
-                continue
-            self.cloud_extent = cloud_extent_xy(inp.points_m, self.center_m, self.m.r_filter_m)
-            with contextlib.suppress(asyncio.QueueEmpty):
-                self._clouds.get_nowait()  # latest cloud wins
-            self._clouds.put_nowait((inp, t_last_in))
-
-    async def _planner(self) -> None:
-        from n3dr.planning.errors import PlanningError
-
-        while True:
-            inp, t_last_in = await self._clouds.get()
-            if not self.manager._states:  # nobody scanning (still taking off, or all landed)
-                continue
-            t0 = time.monotonic()
-            try:
-                d = await self.manager.decide_now(replace(inp, capture_centers_m=as_points(self.capture_positions),
-                                                          capture_uavs=tuple(self.capture_uavs)))
-            except PlanningError as e:
-                self.session.journal_event("planning_error", iteration=inp.iteration, error=e.one_line())
-                continue
-            lat = time.monotonic() - t_last_in
-            self.loop_latencies_s.append(lat)
-            self.last_decision = d
-            rec = {"iteration": d.iteration, "terminate": d.terminate, "policy": d.policy,
-                   "scores": [round(r.score, 4) for r in d.regions], "taus": [r.tau for r in d.regions],
-                   "seen": [None if r.seen is None else round(r.seen, 3) for r in d.regions],
-                   "plans": [{"uav": p.uav, "region": p.region, "goal_m": [round(v, 3) for v in p.position_m],
-                              "yaw_rad": round(p.yaw_rad, 3), **({"ring": p.ring} if d.n_rings > 1 else {})} for p in d.plans],
-                   "planning_s": round(time.monotonic() - t0, 3), "loop_latency_s": round(lat, 3)}
-            self.decisions.append(rec)
-            self.session.journal_event("coverage_decision", **rec)
-            self.event(f"coverage: S={rec['scores']} τ={rec['taus']} seen={rec['seen']} → " +
-                       ("covered" if d.terminate else ", ".join(f"uav{p.uav}→R{p.region}" + (f"/ring{p.ring}" if d.n_rings > 1 else "")
-                                                                 for p in d.plans)))
-            if self.policy == "static":
-                continue  # the static orbit flies on; the scores are recorded for comparison only
-            if d.cells:  # several rings: per (region, ring) cell
-                taus = {r.index for r in d.regions if r.tau is not None}
-                self.covered_cells = frozenset((c.region, c.ring) for c in d.cells if c.region in taus and (c.covered or c.photographed))
-            else:
-                self.covered_cells = frozenset((r.index, 0) for r in d.regions if r.tau is not None and (r.covered or r.photographed))
-            if d.terminate:
-                self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
-                continue
-            reg = self.merges[-1]["num_reg"] if self.merges else 0
-            for plan in d.plans:
-                if self.pilots[plan.uav].state != PilotState.SCAN:
-                    continue
-                # the plan it flies already, and the live model has not grown since it was sent: go on with it
-                if self.strategy.set_plan(plan.uav, plan, keep_same=reg <= self._sent_at_reg.get(plan.uav, -1)):
-                    self._sent_at_reg[plan.uav] = reg
-                else:
-                    self.plans_kept += 1
-                    self.session.journal_event("plan_kept", uav=plan.uav, region=plan.region, iteration=d.iteration,
-                                               registered=reg)
 
     async def _watchdog(self) -> None:
         m = self.m
@@ -563,12 +326,6 @@ class MissionDaemon:
                 self.mocap.stop()
         return self._result(error)
 
-    async def _final_merge(self) -> None:
-        try:
-            await asyncio.wait_for(self.sfm.merge_now("final"), self.f.final_merge_timeout_s)
-        except (asyncio.TimeoutError, Exception) as e:  # noqa: BLE001 - the images are on disk; reconstruct can redo SfM
-            self.session.journal_event("sfm_error", error=f"final merge: {type(e).__name__}: {e}"[:200])
-
     def _result(self, error: BaseException | None) -> MissionResult:
         summary = self.summary()
         if error is not None and not isinstance(error, (KeyboardInterrupt, asyncio.CancelledError)):
@@ -608,24 +365,7 @@ class MissionDaemon:
         }
 
 
-async def _warm_up() -> None:
-    """Import what the first merge's hand-off needs (open3d reads the cloud: ~0.6 s, holding the GIL)
-    while the UAVs connect and take off, not on the first decision's latency path (0.8–1.0 s measured)."""
-    def load() -> None:
-        import open3d  # noqa: F401
-
-        import n3dr.planning.io  # noqa: F401
-
-    with contextlib.suppress(Exception):  # a failed import shows up where the module is used
-        await asyncio.to_thread(load)
-
-
 def _root_error(e: BaseException) -> BaseException:
     while isinstance(e, BaseExceptionGroup) and e.exceptions:  # noqa: F821 - builtin on 3.11
         e = e.exceptions[0]
     return e
-
-
-async def _quiet(aw: Any) -> None:
-    with contextlib.suppress(Exception):
-        await asyncio.wait_for(aw, 5.0)
