@@ -62,7 +62,10 @@ the few-centimetre baselines of neighbouring images."""
 class SfmConfig(Section):
     """Streaming incremental SfM on a process pool (pycolmap)."""
 
-    workers: int = Field(4, ge=1, le=64, description="Feature-extraction/matching worker processes.")
+    workers: int = Field(
+        4, ge=1, le=64,
+        description="Feature-extraction/matching worker processes, at most one per CPU core (more only starve the owner process every frame goes through: on 2 cores, 4 workers gave the static orbit's live loop a p95 of 5.3 s, 2 workers 2.5 s).",
+    )
     sift_backend: Literal["opencv", "colmap"] = Field(
         "opencv",
         description="SIFT implementation: opencv (cv2.SIFT, ~35 ms per 324x244 frame) or colmap (pycolmap CPU SIFT, ~200 ms).",

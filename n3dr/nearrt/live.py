@@ -193,8 +193,9 @@ class LiveModel(BootstrapMixin, ResolveMixin):
         self._cache_dirty = True
         return iid
 
-    def add_matches(self, path: str | None, key: str | None = None) -> int:
-        """Write the verified pairs of a match job's file into the database; returns pairs written.
+    def add_matches(self, path: str | list[str] | None, key: str | None = None) -> int:
+        """Write the verified pairs of a match job's file (or of every part's file, a list) into the
+        database; returns pairs written.
 
         ``key`` (the new image of the match job) becomes ready for registration; images
         are only tried once their matches are in.
@@ -205,8 +206,10 @@ class LiveModel(BootstrapMixin, ResolveMixin):
                 self.fresh.add(self.id_of[key])
         if path is None:
             return 0
-        with open(path, "rb") as f:
-            pairs = pickle.load(f)
+        pairs = []
+        for one in [path] if isinstance(path, str) else path:
+            with open(one, "rb") as f:
+                pairs.extend(pickle.load(f))
         n = 0
         for key1, key2, matches, tvg in pairs:
             i1, i2 = self.id_of.get(key1), self.id_of.get(key2)

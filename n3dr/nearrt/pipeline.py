@@ -26,6 +26,7 @@ import asyncio
 import contextlib
 import dataclasses
 import logging
+import os
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -48,6 +49,7 @@ from n3dr.nearrt.jobs import (
     RegisterReport,
 )
 from n3dr.nearrt.pool import (
+    PriorityGate,
     ProcessPool,
     background_init,
     call_owner,
@@ -64,6 +66,27 @@ from n3dr.session import atomic_write_json
 log = logging.getLogger(__name__)
 
 
+def worker_processes(configured: int) -> int:
+    """``sfm.workers`` capped at the CPU count: the workers' jobs are single-threaded and CPU-bound,
+    so more processes than cores add no throughput and take the CPU from the owner process, the
+    serial stage every frame's registration and every merge wait for."""
+    return max(1, min(int(configured), os.cpu_count() or 1))
+
+
+MATCH_PART_MIN_PAIRS = 3
+"""A frame's candidate pairs are matched in up to one job per worker, each with at least this many."""
+
+
+def match_parts(n_pairs: int, n_workers: int) -> list[tuple[int, int]]:
+    """``[(start, end), ...]``: a frame's ``n_pairs`` candidate pairs split into up to ``n_workers``
+    consecutive parts of at least :data:`MATCH_PART_MIN_PAIRS` (one part below that). Matching and
+    verifying 8–11 pairs took a worker 0.3–0.4 s, the largest stage of a frame's latency; the parts
+    run side by side (a merge waits for its last frame), and the pairs found are the same."""
+    k = max(1, min(int(n_workers), n_pairs // MATCH_PART_MIN_PAIRS))
+    edges = [round(i * n_pairs / k) for i in range(k + 1)]
+    return [(edges[i], edges[i + 1]) for i in range(k)]
+
+
 class SfmError(N3drError):
     """The near-RT SfM pipeline cannot go on (a merge timed out, the owner keeps dying)."""
 
@@ -76,6 +99,8 @@ class _Pending:
     checked: asyncio.Future[None]
     """Set once the frame passed the duplicate check (done in submission order)."""
     previous: asyncio.Future[None] | None
+    seq: int = 0
+    """Submission order: the frame's worker jobs start oldest first (:class:`PriorityGate`)."""
 
 
 class SfmPipeline(RefinerMixin):
@@ -109,7 +134,10 @@ class SfmPipeline(RefinerMixin):
         """Frames that got a ROI (their features were spent on the object first)."""
         self.pairs_prior_rejected = 0
         """Verified image pairs rejected by the pose-prior check (sfm.pair_prior_max_epipolar_px)."""
-        self.workers = ProcessPool(cfg.workers, initializer=worker_init, retries=cfg.job_retries, name="sfm-workers")
+        self._n_workers = worker_processes(cfg.workers)
+        self.workers = ProcessPool(self._n_workers, initializer=worker_init, retries=cfg.job_retries, name="sfm-workers")
+        self._worker_gate = PriorityGate(self._n_workers)
+        self._seq = 0
         self.owner = ProcessPool(
             1,
             initializer=owner_init,
@@ -245,7 +273,8 @@ class SfmPipeline(RefinerMixin):
         await self._slots.acquire()
         self.trigger.count()
         loop = asyncio.get_running_loop()
-        p = _Pending(frame, now, loop.create_future(), loop.create_future(), self._last_checked)
+        self._seq += 1
+        p = _Pending(frame, now, loop.create_future(), loop.create_future(), self._last_checked, self._seq)
         self._last_checked = p.checked
         self._since_merge.append(p)
         self._spawn(self._process(p))
@@ -312,6 +341,10 @@ class SfmPipeline(RefinerMixin):
         return out
 
     # -- internals
+    async def _match(self, seq: int, job: MatchJob) -> MatchResult:
+        async with self._worker_gate.slot(seq):
+            return await self.workers.run(call_sfm, "match_image", job)
+
     def _checkable_prior(self, fr: Frame) -> tuple[float, ...] | None:
         """``fr``'s camera pose prior (16 floats) when its source is accurate enough to check pairs, else None."""
         if self.cfg.pair_prior_max_epipolar_px <= 0 or fr.prior_source not in PRIOR_CHECK_SOURCES:
@@ -375,11 +408,12 @@ class SfmPipeline(RefinerMixin):
             mark = now
 
         try:
-            res: FeatureResult = await self.workers.run(
-                call_sfm, "extract_features",
-                ExtractJob(fr.key, fr.path, str(self.work_dir / "features" / (fr.key + ".npz")), self._settings,
-                           self._roi(fr)),
-            )
+            async with self._worker_gate.slot(p.seq):
+                res: FeatureResult = await self.workers.run(
+                    call_sfm, "extract_features",
+                    ExtractJob(fr.key, fr.path, str(self.work_dir / "features" / (fr.key + ".npz")), self._settings,
+                               self._roi(fr)),
+                )
             self.timings["extract_s"] += res.elapsed_s
             lap("extract", res.elapsed_s)
             if p.previous is not None:  # duplicates are judged in capture order
@@ -415,20 +449,21 @@ class SfmPipeline(RefinerMixin):
             self._ingested.append((fr.key, res.feature_path, spec))
             self._ingested_priors.append(fr.prior_m)
             self._ingested_T.append(prior_T)
-            path = None
+            paths: list[str] = []
             if others:
-                mr: MatchResult = await self.workers.run(
-                    call_sfm, "match_image",
-                    MatchJob(fr.key, res.feature_path, spec, others,
-                             str(self.work_dir / "matches" / (fr.key + ".pkl")), self._match_settings, prior_T, other_T),
-                )
-                self.pairs_prior_rejected += mr.n_prior_rejected
-                self.timings["match_s"] += mr.elapsed_s
-                path = mr.out_path
-                lap("match", mr.elapsed_s)
+                results = await asyncio.gather(*(
+                    self._match(p.seq, MatchJob(fr.key, res.feature_path, spec, others[a:b],
+                                                str(self.work_dir / "matches" / f"{fr.key}.{n}.pkl"), self._match_settings,
+                                                prior_T, other_T[a:b]))
+                    for n, (a, b) in enumerate(match_parts(len(others), self._n_workers))))
+                for mr in results:
+                    self.pairs_prior_rejected += mr.n_prior_rejected
+                    self.timings["match_s"] += mr.elapsed_s
+                    paths.append(mr.out_path)
+                lap("match", max(mr.elapsed_s for mr in results))
             waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
             self._reg_waiters[fr.key] = waiter
-            await self._owner("add_matches", path, fr.key)
+            await self._owner("add_matches", paths, fr.key)
             lap("add_matches")
             self._register_wake.set()
             await waiter

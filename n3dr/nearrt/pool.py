@@ -16,6 +16,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import functools
+import heapq
+import itertools
 import logging
 import multiprocessing
 import os
@@ -215,3 +217,46 @@ class ProcessPool:
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None
+
+
+class PriorityGate:
+    """At most ``slots`` jobs at once; a waiting job starts lowest ``key`` first (then in arrival order).
+
+    The SfM pipeline runs every worker job of a frame through it with the frame's sequence number
+    as the key, so an older frame's matching starts before a newer frame's extraction: a merge
+    waits for its last frames, and with first-come order on a loaded machine their matching queued
+    behind the extraction of every frame that arrived meanwhile."""
+
+    def __init__(self, slots: int) -> None:
+        self._free = int(slots)
+        self._waiting: list[tuple[Any, int, asyncio.Future[None]]] = []
+        self._order = itertools.count()
+
+    async def acquire(self, key: Any) -> None:
+        if self._free > 0 and not self._waiting:
+            self._free -= 1
+            return
+        fut: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._waiting, (key, next(self._order), fut))
+        try:
+            await fut
+        except asyncio.CancelledError:
+            if fut.done() and not fut.cancelled():  # granted, then cancelled: pass the slot on
+                self.release()
+            raise
+
+    def release(self) -> None:
+        while self._waiting:
+            _, _, fut = heapq.heappop(self._waiting)
+            if not fut.done():
+                fut.set_result(None)
+                return
+        self._free += 1
+
+    @contextlib.asynccontextmanager
+    async def slot(self, key: Any) -> Any:
+        await self.acquire(key)
+        try:
+            yield
+        finally:
+            self.release()

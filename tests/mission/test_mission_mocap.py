@@ -10,7 +10,20 @@ import numpy as np
 import pytest
 
 from n3dr.link.crazyflie import UavLink
-from n3dr.mission.mocap import MocapError, MocapFeed, probe_natnet
+from n3dr.mission.mocap import MocapError, MocapFeed, probe_natnet, quat_xyzw_to_rpy
+
+
+def test_closed_form_attitude_matches_the_rotation_matrix_route() -> None:
+    """The stream's per-pose attitude (closed form) equals ``R_to_rpy(quat_xyzw_to_R(q))`` (scipy),
+    also for unnormalised quaternions and near the pitch singularity."""
+    from n3dr.geometry import R_to_quat_xyzw, R_to_rpy, quat_xyzw_to_R, rpy_to_R
+
+    rng = np.random.default_rng(3)
+    qs = [R_to_quat_xyzw(rpy_to_R(*a)) for a in rng.uniform([-3.1, -1.5, -3.1], [3.1, 1.5, 3.1], (200, 3))]
+    qs += [2.5 * np.asarray(qs[0]), R_to_quat_xyzw(rpy_to_R(0.3, 1.5699, -2.0)), (0.0, 0.0, 0.0, 1.0)]
+    for q in qs:
+        want = R_to_rpy(quat_xyzw_to_R(np.asarray(q, float) / np.linalg.norm(q)))
+        assert quat_xyzw_to_rpy(tuple(q)) == pytest.approx(want, abs=1e-6), q
 
 
 def test_silent_mocap_host_is_an_error_not_a_frozen_daemon() -> None:
