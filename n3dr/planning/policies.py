@@ -52,7 +52,7 @@ from n3dr.planning.coverage import (
 )
 from n3dr.planning.direction_coverage import direction_coverage, well_triangulated
 from n3dr.planning.errors import PlanningError
-from n3dr.planning.rings import CellScore, least_flown_rings, ring_cells
+from n3dr.planning.rings import CellScore, least_flown_rings, lowest_altitude, ring_cells
 from n3dr.planning.view_coverage import (
     ViewCoverage,
     arc_coverage,
@@ -470,8 +470,10 @@ def decide(
         view = view_scores(prep, settings, inp)
         seen = None if view is None else view.fraction
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
+        lowest, fills = (None, None) if cams is None else lowest_altitude(g, [st.uav for st in states], cams)
         cells = ring_cells(g, len(states), ratio_s, seen, cams, cam_rings, c,
-                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg)
+                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg,
+                           lowest=lowest, fills_lowest=fills)
         covered, photographed = cells.covered.all(axis=0), cells.photographed.all(axis=0)
         arc = None if cells.arc is None else cells.arc.min(axis=0)
         terminate = bool(covered.all())

@@ -18,6 +18,15 @@ geometric coverage). With J > 1 rings the arc half of the stop rule is therefore
   0.72–0.76). Measured with it on the lowest ring as well (5e1e07b, reverted; seed 0, budget 100):
   tall 70 images instead of 46 for the same 0.928, printed with its top ring 61 images (80 % of
   static's) and 0.825 instead of 49 (64 %) and 0.815;
+* on the **lowest ring** the arc counts only the captures taken at the lowest altitude (the
+  lowest flying UAV's ring 0, within Δz / 2, or lower: :func:`lowest_altitude`), and only that UAV
+  is ranked for its holes (for the others those cells read as if the arc were flown). Surfaces
+  that face down are seen from there alone: printed with its top ring (seed 0, budget 100,
+  session 23's missions, truth mesh), 80 % of the surface static saw and algorithm1 missed faced
+  down, static without UAV 1's ring-0 images kept 0.8319 of its 0.8325, and the 6 images a greedy
+  search adds to algorithm1's to pass static's coverage were all UAV 0's ring-0 images (its own
+  ring-0 arc had a 62° hole that UAV 1's images, 10 cm higher, closed for the pooled rule). With
+  one UAV left it is the lowest;
 * S_k (the SfM's points) and f_k (the view rule on the region's hull, every camera of its sector
   whatever its ring) stay per region, shared by its cells. (A view rule per cell — own cameras on
   the cell's ring, hull samples by the ring that views them best — was tried first: the top ring
@@ -42,6 +51,9 @@ import numpy as np
 
 from n3dr.planning.coverage import OrbitGeometry
 from n3dr.planning.view_coverage import arc_coverage, arc_hold_azimuths
+
+LOWEST_TOLERANCE_M = 0.05
+"""Captures within this height of the lowest altitude belong to it when the UAVs share one altitude (Δz = 0)."""
 
 
 @dataclass(frozen=True)
@@ -84,7 +96,8 @@ class RingCells:
 
 def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.ndarray | None,
                captures_m: np.ndarray | None, capture_ring: np.ndarray | None, centroid_m: np.ndarray, *,
-               view_min_fraction: float, view_max_gap_deg: float) -> RingCells:
+               view_min_fraction: float, view_max_gap_deg: float, lowest: np.ndarray | None = None,
+               fills_lowest: np.ndarray | None = None) -> RingCells:
     """The cell rule of the module docstring.
 
     Args:
@@ -92,6 +105,10 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         seen: (R,) f_k (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) or None (view rule
             off or no captures: then only S_k counts, as without rings).
         captures_m, capture_ring: (C, 3) where the images were taken and (C,) their rings (the arc rule).
+        lowest: (C,) bool, the captures taken at the lowest altitude (:func:`lowest_altitude`): ring 0's
+            arc counts only these; None: every ring-0 capture.
+        fills_lowest: (U,) bool, the UAVs flying that altitude; for the others ring 0's cells read as
+            if its arc were flown (their images there add none to it). None: every UAV.
     """
     j_n, r_n = geom.n_rings, geom.regions
     ratio_s = np.asarray(ratio_s, dtype=float)
@@ -99,23 +116,45 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
     if seen is not None:
         seen = np.broadcast_to(np.asarray(seen, dtype=float), (j_n, r_n)).copy()
         ratio = np.minimum(ratio, seen / view_min_fraction)
+    ratio_view = ratio.copy()  # S_k and f_k, without the arc rule
     arc = holds = None
     if seen is not None and view_max_gap_deg > 0 and captures_m is not None:
         cams = np.asarray(captures_m, dtype=float).reshape(-1, 3)
         ring = np.asarray(capture_ring, dtype=int)
-        arc = np.stack([arc_coverage(cams[ring == j], centroid_m, geom, view_max_gap_deg) for j in range(j_n)])
-        hold_jr = np.stack([arc_hold_azimuths([(cams[ring == j], view_max_gap_deg)], centroid_m, geom) for j in range(j_n)])
+        groups = [ring == j for j in range(j_n)]
+        if lowest is not None:
+            groups[0] = groups[0] & np.asarray(lowest, dtype=bool)
+        arc = np.stack([arc_coverage(cams[m], centroid_m, geom, view_max_gap_deg) for m in groups])
+        hold_jr = np.stack([arc_hold_azimuths([(cams[m], view_max_gap_deg)], centroid_m, geom) for m in groups])
         holds = np.broadcast_to(hold_jr.T[None], (n_uavs, r_n, j_n)).copy()
         ratio = np.minimum(ratio, np.where(arc >= 1.0 - 1e-9, 1.0, arc))
     covered = ratio >= 1.0
-    photographed = np.zeros((j_n, r_n), bool) if seen is None else seen >= view_min_fraction
+    seen_ok = np.zeros((j_n, r_n), bool) if seen is None else seen >= view_min_fraction
+    photographed = seen_ok.copy()
     if arc is not None:
         photographed &= arc >= 1.0 - 1e-9
-    # worst first: cells still to photograph (by ratio), then those photographed and waiting for the
-    # SfM's points (flying there adds no image), then the covered ones
-    need = np.where(covered, 2.0 + np.minimum(ratio, 1e6), np.where(photographed, 1.0 + ratio_s[None, :], ratio))
-    return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed,
-                     need=np.broadcast_to(need.T[None], (n_uavs, r_n, j_n)).copy(), holds=holds)
+
+    def priority(r: np.ndarray, cov: np.ndarray, ph: np.ndarray) -> np.ndarray:
+        # worst first: cells still to photograph (by ratio), then those photographed and waiting for
+        # the SfM's points (flying there adds no image), then the covered ones
+        return np.where(cov, 2.0 + np.minimum(r, 1e6), np.where(ph, 1.0 + ratio_s[None, :], r))
+
+    need = np.broadcast_to(priority(ratio, covered, photographed).T[None], (n_uavs, r_n, j_n)).copy()
+    if arc is not None and fills_lowest is not None and not np.all(fills_lowest):
+        above = ~np.asarray(fills_lowest, dtype=bool)
+        need[above, :, 0] = priority(ratio_view[:1], ratio_view[:1] >= 1.0, seen_ok[:1])[0]
+    return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed, need=need, holds=holds)
+
+
+def lowest_altitude(geom: OrbitGeometry, uavs: list[int], captures_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(lowest (C,), fills (U,))``: the captures taken at the lowest ring-0 altitude of the UAVs
+    ``uavs`` (within Δz / 2 of it, or anything lower: a UAV no longer flying may have been lower),
+    and which of those UAVs fly it. Surfaces that face down are seen from there alone."""
+    alt = np.array([geom.cell_altitude_m(int(u), 0) for u in uavs], dtype=float)
+    low = float(alt.min())
+    tol = 0.5 * geom.delta_z_m if geom.delta_z_m > 0 else LOWEST_TOLERANCE_M
+    cams = np.asarray(captures_m, dtype=float).reshape(-1, 3)
+    return cams[:, 2] <= low + tol, alt <= low + 1e-9
 
 
 def least_flown_rings(geom: OrbitGeometry, captures_m: np.ndarray | None, capture_ring: np.ndarray | None,

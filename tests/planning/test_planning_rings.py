@@ -131,6 +131,33 @@ def test_a_hole_in_one_rings_arc_sends_a_uav_to_that_cell(tall) -> None:
     assert hold == pytest.approx(230.0, abs=2.0)  # the middle of the hole
 
 
+def test_the_lowest_rings_arc_counts_the_lowest_altitude_only(tall) -> None:
+    """Both UAVs all around ring 1 and UAV 1 all around ring 0 (0.325 m), UAV 0 (0.225 m) all around
+    ring 0 but for 60 degrees of region 2. Every UAV's captures together close ring 0's arc, but
+    surfaces that face down are seen from the lowest altitude alone (printed with its top ring,
+    session 24: 80 % of what static saw and algorithm1 missed faced down, all of it seen from UAV 0's
+    ring-0 images), so only there ring 0's arc counts: cell (ring 0, region 2) is to photograph and
+    UAV 0 — not UAV 1, whose images there add nothing to it — goes to the hole. With UAV 0 no longer
+    flying, UAV 1's ring 0 is the lowest altitude left and the object is covered."""
+    cams, uavs = _flown([0, 1])
+    az = np.degrees(np.arctan2(cams[:, 1], cams[:, 0])) % 360.0
+    keep = ~((np.asarray(uavs) == 0) & (cams[:, 2] < 0.3) & (az > 200.0) & (az < 260.0))
+    cams, uavs = cams[keep], tuple(np.asarray(uavs)[keep])
+    inp = CoverageInput(_sfm(tall, cams, 7), capture_centers_m=cams, capture_uavs=uavs)
+    s = _settings()
+    states = opposing_starts(s.geom, 2)
+    d = decide(inp, states, s)
+    todo = [(c.ring, c.region) for c in d.cells if not c.photographed]
+    assert todo == [(0, 2)] and not d.terminate, [(c.ring, c.region, c.seen, c.arc) for c in d.cells]
+    sent = [p for p in d.plans if p.region == 2]
+    assert len(sent) == 1 and sent[0].uav == 0 and sent[0].ring == 0
+    assert sent[0].position_m[2] == pytest.approx(_plan().altitude_m(0, 0))
+    hold = np.degrees(np.arctan2(sent[0].position_m[1], sent[0].position_m[0])) % 360.0
+    assert hold == pytest.approx(232.0, abs=2.0)  # the middle of UAV 0's hole, 199-265 degrees
+    alone = decide(inp, [states[1]], s)  # UAV 0 lost: the lowest altitude left is UAV 1's
+    assert alone.terminate, [(c.ring, c.region, c.seen, c.arc) for c in alone.cells]
+
+
 def test_one_ring_decisions_are_unchanged_in_kind(tall) -> None:
     """With one ring the decision has no cells, its JSON no ring, and every plan is on ring 0."""
     cams, uavs = _flown([0])
