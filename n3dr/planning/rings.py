@@ -52,6 +52,10 @@ import numpy as np
 from n3dr.planning.coverage import OrbitGeometry
 from n3dr.planning.view_coverage import arc_coverage, arc_hold_azimuths
 
+ARC_OPEN_FIRST = 1e-3
+"""Added to the priority of a cell to photograph whose arc the UAV cannot fill (flown, or ring 0 above
+the lowest altitude): ties go to cells where its images still count for the arc."""
+
 LOWEST_TOLERANCE_M = 0.05
 """Captures within this height of the lowest altitude belong to it when the UAVs share one altitude (Δz = 0)."""
 
@@ -140,9 +144,16 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         return np.where(cov, 2.0 + np.minimum(r, 1e6), np.where(ph, 1.0 + ratio_s[None, :], r))
 
     need = np.broadcast_to(priority(ratio, covered, photographed).T[None], (n_uavs, r_n, j_n)).copy()
-    if arc is not None and fills_lowest is not None and not np.all(fills_lowest):
-        above = ~np.asarray(fills_lowest, dtype=bool)
-        need[above, :, 0] = priority(ratio_view[:1], ratio_view[:1] >= 1.0, seen_ok[:1])[0]
+    if arc is not None:
+        closed = np.broadcast_to((arc >= 1.0 - 1e-9).T[None], (n_uavs, r_n, j_n)).copy()  # (U, R, J)
+        if fills_lowest is not None and not np.all(fills_lowest):
+            above = ~np.asarray(fills_lowest, dtype=bool)
+            need[above, :, 0] = priority(ratio_view[:1], ratio_view[:1] >= 1.0, seen_ok[:1])[0]
+            closed[above, :, 0] = True  # their images there add nothing to ring 0's arc
+        # among cells still to photograph, one whose arc the UAV can still fill comes first: while the
+        # live model lags (S_k = 0 everywhere) every such cell's ratio is 0, and the shortest travel
+        # kept each UAV slow-orbiting its own flown cell on stall-valve images (session 24)
+        need = np.where((need < 1.0) & closed, need + ARC_OPEN_FIRST, need)
     return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed, need=need, holds=holds)
 
 

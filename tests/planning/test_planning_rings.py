@@ -158,6 +158,31 @@ def test_the_lowest_rings_arc_counts_the_lowest_altitude_only(tall) -> None:
     assert alone.terminate, [(c.ring, c.region, c.seen, c.arc) for c in alone.cells]
 
 
+def test_while_the_model_lags_each_uav_goes_where_its_images_still_count_for_an_arc() -> None:
+    """No SfM points yet (S_k = 0, f_k = 0: every cell's ratio is 0) and UAV 0 has flown ring 0's arc
+    of region 2, where it is. Before, the tie went to the shortest travel: UAV 0 stayed and slow-orbited
+    its flown arc, and UAV 1 stayed on ring 0, where its images add nothing to the arc (measured,
+    printed, session 24: both waited 16 s on stall-valve images). Now a cell whose arc the UAV can
+    still fill ranks first, by ``ARC_OPEN_FIRST``: UAV 0 leaves region 2's ring 0, UAV 1 climbs to ring 1."""
+    from n3dr.planning.assignment import UavState, ranked_cells
+    from n3dr.planning.rings import ARC_OPEN_FIRST, lowest_altitude, ring_cells
+
+    g = _settings().geom
+    plan = _plan()
+    a = np.deg2rad(np.arange(181.0, 270.0, 6.0))
+    cams = np.stack([np.cos(a), np.sin(a), np.full(len(a), plan.altitude_m(0, 0))], axis=1)
+    lowest, fills = lowest_altitude(g, [0, 1], cams)
+    assert lowest.all() and fills.tolist() == [True, False]
+    cells = ring_cells(g, 2, np.zeros(4), np.zeros(4), cams, np.zeros(len(cams), int), np.array(CENTRE),
+                       view_min_fraction=0.95, view_max_gap_deg=24.0, lowest=lowest, fills_lowest=fills)
+    assert cells.arc[0, 2] == 1.0 and cells.need[0, 2, 0] == pytest.approx(ARC_OPEN_FIRST)
+    assert np.count_nonzero(cells.need[0]) == 1  # every other cell is open for UAV 0
+    assert cells.need[1, :, 0] == pytest.approx([ARC_OPEN_FIRST] * 4) and not cells.need[1, :, 1].any()
+    states = [UavState(0, tuple(cams[7]), 0.0), UavState(1, (0.0, 1.0, plan.altitude_m(1, 0)), 0.0)]
+    best = ranked_cells(np.round(cells.need, 9), states, g)[0]
+    assert best[0] != (2, 0) and best[1][1] == 1, best
+
+
 def test_one_ring_decisions_are_unchanged_in_kind(tall) -> None:
     """With one ring the decision has no cells, its JSON no ring, and every plan is on ring 0."""
     cams, uavs = _flown([0])
