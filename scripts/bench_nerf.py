@@ -242,7 +242,9 @@ def run_suite(args) -> int:
                                     threads=args.threads, console=console,
                                     render_dir=None if args.renders is None else args.renders / name / vname,
                                     unbounded=unb,
-                                    run_dir=None if args.keep_runs is None else args.keep_runs / name / vname)
+                                    run_dir=None if args.keep_runs is None else args.keep_runs / name / vname,
+                                    final_also={lbl: parse_params(kv.split(",")) for lbl, kv in
+                                                (fa.split(":", 1) for fa in args.final_also)} if vname != "baseline" else None)
             r["variant_args"] = {"param": args.param, "camera_opt": cam, "normalization": norm, "unbounded": unb}
             r["load_after"] = load()
             res["results"].setdefault(name, {})[vname] = r
@@ -275,6 +277,9 @@ def main() -> int:
     ap.add_argument("--renders", type=Path, help="with --suite: write the last checkpoint's renders (above ground truth) here")
     ap.add_argument("--baseline-only", action="store_true", help="with --suite: only the baseline variant (see --baseline)")
     ap.add_argument("--keep-runs", type=Path, help="with --suite: keep each run folder (checkpoint) under DIR/SCENE/VARIANT")
+    ap.add_argument("--final-also", action="append", default=[], metavar="LABEL:KEY=VALUE[,KEY=VALUE]",
+                    help="with --suite: also measure the final checkpoint with these render-time parameters "
+                         "(e.g. coarse:occ_eval_subdivide=1), the same field rendered differently")
     ap.add_argument("--append", action="store_true", help="with --suite: add to the results already in --json")
     ap.add_argument("--cache", type=Path, help="with --suite: dataset cache (default .cache/bench_nerf)")
     ap.add_argument("--quick", action="store_true", help="short runs (1.5 min per scene)")

@@ -192,10 +192,13 @@ def train_and_measure(dataset_dir: Path, *, params, camera_opt: str, normalizati
                       checkpoints_min: list[float], eval_views: int, final_views: int | None = None,
                       lpips_net: str | None = "alex",
                       threads: int | None = 2, seed: int = 0, mask_dilate_px: int = 4, console=None,
-                      render_dir: Path | None = None, unbounded: str = "auto", run_dir: Path | None = None) -> dict:
+                      render_dir: Path | None = None, unbounded: str = "auto", run_dir: Path | None = None,
+                      final_also: dict[str, dict] | None = None) -> dict:
     """Train ``params`` on a dataset folder; held-out metrics at each checkpoint (the last on every view).
 
     ``run_dir``: keep the run folder (run.json, last checkpoint) there instead of a temporary one.
+    ``final_also``: label → render-time parameter overrides (e.g. ``{"occ_eval_subdivide": 1}``),
+    each measured on the final checkpoint as well (the same field, rendered differently).
     """
     import tempfile
 
@@ -233,6 +236,7 @@ def train_and_measure(dataset_dir: Path, *, params, camera_opt: str, normalizati
         tr.model.train()
         occ = tr.model.occupancy
         pt = {"minutes": at_min, "train_s": round(tr.elapsed_s, 1), "step": tr.step, **m, "load": os.getloadavg()[0],
+              "render_s": round(time.perf_counter() - t0, 1),
               "occupied": None if occ is None else float(occ.occupied.float().mean())}
         curve.append(pt)
         console.print(f"  {Path(dataset_dir).name} {at_min:4.1f} min step {tr.step:6d}: PSNR {m['psnr']:.2f}"
@@ -252,7 +256,19 @@ def train_and_measure(dataset_dir: Path, *, params, camera_opt: str, normalizati
         last = list(range(n_all)) if final_views is None or final_views >= n_all else \
             sorted({int(round(k)) for k in np.linspace(0, n_all - 1, final_views)})
         measure(tr, last, minutes, render_dir)
-    return {"curve": curve, "final": curve[-1], "train": summary, "camera_opt": tr.camera_opt_mode,
+        also: dict[str, dict] = {}
+        for label, overrides in (final_also or {}).items():
+            t_also = time.perf_counter()
+            tr.model.params = params.with_(**overrides)
+            tr.model.eval()
+            with torch.no_grad():
+                tt = state["test"]
+                also[label] = heldout_metrics(tr.model, tt.rays, tt.hw, test.images, masks, last, lpips_net) | {
+                    "overrides": overrides, "render_s": round(time.perf_counter() - t_also, 1)}
+            tr.model.params = params
+            console.print(f"  {Path(dataset_dir).name} final, {label}: PSNR {also[label]['psnr']:.2f}"
+                          + (f", object {also[label]['psnr_object']:.2f}" if "psnr_object" in also[label] else ""))
+    return {"curve": curve, "final": curve[-1], "final_also": also, "train": summary, "camera_opt": tr.camera_opt_mode,
             "unbounded": tr.unbounded,
             "normalization": normalization, "n_train": len(splits.train), "n_test": n_all,
             "image_hw": [splits.train.height, splits.train.width], "params": params.to_dict()}

@@ -24,6 +24,7 @@ from n3dr.nerf.samplers import (
     compact_occupied,
     pdf_edges,
     piecewise_edges,
+    subdivide_intervals,
 )
 
 
@@ -142,6 +143,12 @@ class NerfModel(nn.Module):
                                                         cand[:, 0], cand[:, -1], hit)
             if train and p.occ_ert_transmittance > 0.0:
                 valid = self._early_termination(o, d, t0, t1, valid, p.occ_ert_transmittance)
+            elif not train and p.occ_eval_subdivide > 1:
+                # renders: a finer quadrature of the field than the training's jittered candidates
+                # (their midpoints alias a surface thinner than one candidate interval), over the
+                # stretch before the ray's transmittance falls below 1e-4 (a density-only pass)
+                valid = self._early_termination(o, d, t0, t1, valid, 1e-4)
+                t0, t1, valid = subdivide_intervals(t0, t1, valid, p.occ_eval_subdivide)
         S = t0.shape[1]
         mid = 0.5 * (t0 + t1)
         x = (o[:, None, :] + d[:, None, :] * mid[..., None]).reshape(-1, 3)

@@ -48,6 +48,7 @@ class NerfParams:
     occ_box: float | None = None  # occupancy sampler: sample only inside ‖x‖∞ ≤ occ_box (None: whole ray)
     occ_spread: bool = True  # occupancy sampler: rays with too many occupied cells keep every s-th (else the first)
     occ_ert_transmittance: float = 0.0  # occupancy sampler, training: drop samples once T < this (0: off)
+    occ_eval_subdivide: int = 1  # occupancy sampler, renders: split each sample interval in this many (finer quadrature)
     # unbounded mode (occupancy sampler with occ_box): also sample outside the box, in contracted space,
     # where a second occupancy grid over the contracted cube says something is (fox, the lab's room)
     occ_outer: bool = False
@@ -154,6 +155,9 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     # crosses three shells (2×, 4×, 8× the camera distance) instead of from its direction alone;
     # the lab's room at 3 min: 23.5 → 27.8 dB object, 19.2 → 25.2 dB full frame; printed (sky) a tie
     background="shells",
+    # sixth pass (docs/nerf.md, "Renders at a finer quadrature"): held-out renders and exports split
+    # each sample interval in 4 (before T < 1e-4); the same 10-minute stack checkpoint: 26.1 → 27.6 dB
+    occ_eval_subdivide=4,
 )
 
 TEST = NerfParams(

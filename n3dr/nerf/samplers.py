@@ -231,3 +231,17 @@ def compact_occupied(edges: Tensor, occupied: Tensor, max_samples: int, *, sprea
     t1[rr, slot] = torch.minimum(a + (b - a) * stride[rr, 0].to(edges.dtype), edges[rr, -1])
     valid[rr, slot] = True
     return t0, t1, valid
+
+
+def subdivide_intervals(t0: Tensor, t1: Tensor, valid: Tensor, k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Split every interval [t0, t1) (R, K) into ``k`` equal ones → t0, t1, valid (R, K·k), in ray order.
+
+    A finer quadrature of the same samples' span: each sub-interval is valid where its parent was.
+    """
+    if k <= 1:
+        return t0, t1, valid
+    R, K = t0.shape
+    f = torch.arange(k + 1, device=t0.device, dtype=t0.dtype) / k  # (k + 1,)
+    e = t0[..., None] + (t1 - t0)[..., None] * f  # (R, K, k + 1)
+    return (e[..., :-1].reshape(R, K * k), e[..., 1:].reshape(R, K * k),
+            valid[..., None].expand(R, K, k).reshape(R, K * k))
