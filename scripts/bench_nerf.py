@@ -209,6 +209,10 @@ def run_suite(args) -> int:
 
     console = Console(stderr=True)
     torch.set_num_threads(args.threads)
+    bad = [fa for fa in args.final_also if ":" not in fa or "=" not in fa]
+    if bad:
+        print(f"error: --final-also {bad[0]!r} is not LABEL:KEY=VALUE[,KEY=VALUE]", file=sys.stderr)
+        return 2
     names = ["quick"] if args.quick else (args.scenes or [s.name for s in B.SUITE])
     unknown = [n for n in names if n not in B.SCENES]
     if unknown:

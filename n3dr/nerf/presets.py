@@ -155,7 +155,7 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     # crosses three shells (2×, 4×, 8× the camera distance) instead of from its direction alone;
     # the lab's room at 3 min: 23.5 → 27.8 dB object, 19.2 → 25.2 dB full frame; printed (sky) a tie
     background="shells",
-    # sixth pass (docs/nerf.md, "Sampling along the ray at 10 minutes"): 384 candidates per chord
+    # sixth pass (docs/nerf.md, "sixth pass: sampling along the ray"): 384 candidates per chord
     # (was 192) and renders — held-out views, exports — at twice that quadrature (each sample
     # interval split in 2 before T < 1e-4); printed at 10 min: 22.8 → 25.9 dB object
     occ_candidates=384, occ_max_samples=96, occ_eval_subdivide=2,
