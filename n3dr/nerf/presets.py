@@ -48,6 +48,7 @@ class NerfParams:
     occ_box: float | None = None  # occupancy sampler: sample only inside ‖x‖∞ ≤ occ_box (None: whole ray)
     occ_spread: bool = True  # occupancy sampler: rays with too many occupied cells keep every s-th (else the first)
     occ_ert_transmittance: float = 0.0  # occupancy sampler, training: drop samples once T < this (0: off)
+    occ_eval_subdivide: int = 1  # occupancy sampler, renders: split each sample interval in this many (finer quadrature)
     # unbounded mode (occupancy sampler with occ_box): also sample outside the box, in contracted space,
     # where a second occupancy grid over the contracted cube says something is (fox, the lab's room)
     occ_outer: bool = False
@@ -154,6 +155,10 @@ CPU = CPU_ISSUE14_BASELINE.with_(
     # crosses three shells (2×, 4×, 8× the camera distance) instead of from its direction alone;
     # the lab's room at 3 min: 23.5 → 27.8 dB object, 19.2 → 25.2 dB full frame; printed (sky) a tie
     background="shells",
+    # sixth pass (docs/nerf.md, "sixth pass: sampling along the ray"): 384 candidates per chord
+    # (was 192) and renders — held-out views, exports — at twice that quadrature (each sample
+    # interval split in 2 before T < 1e-4); printed at 10 min: 22.8 → 25.9 dB object
+    occ_candidates=384, occ_max_samples=96, occ_eval_subdivide=2,
 )
 
 TEST = NerfParams(
