@@ -14,6 +14,7 @@ Conventions (stated once, converted at the edges):
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -68,6 +69,21 @@ def R_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
     """Inverse of :func:`rpy_to_R`: returns ``(roll_rad, pitch_rad, yaw_rad)``."""
     yaw, pitch, roll = Rotation.from_matrix(np.asarray(R, dtype=float)).as_euler("ZYX")
     return float(roll), float(pitch), float(yaw)
+
+
+
+def quat_xyzw_to_rpy(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """``(roll, pitch, yaw)`` rad (intrinsic Z-Y-X, :func:`R_to_rpy`) of a quaternion
+    (x, y, z, w), in closed form: every pose of the stream (~100 Hz per body) goes through it on the
+    event loop, and scipy's ``Rotation`` took 0.4 ms a pose (5.1 of the daemon's 15 CPU-s in a
+    static mission, profiled)."""
+    x, y, z, w = (float(v) for v in q)
+    n = math.sqrt(x * x + y * y + z * z + w * w) or 1.0
+    x, y, z, w = x / n, y / n, z / n, w / n
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return roll, pitch, yaw
 
 
 def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray | float:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import math
 import socket
 import struct
 import threading
@@ -26,22 +25,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from n3dr.errors import N3drError
+from n3dr.geometry import quat_xyzw_to_rpy
 from n3dr.link.crazyflie import Telemetry
 from n3dr.link.hub import PoseHistory
-
-
-def quat_xyzw_to_rpy(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
-    """``(roll, pitch, yaw)`` rad (intrinsic Z-Y-X, :func:`n3dr.geometry.R_to_rpy`) of a quaternion
-    (x, y, z, w), in closed form: every pose of the stream (~100 Hz per body) goes through it on the
-    event loop, and scipy's ``Rotation`` took 0.4 ms a pose (5.1 of the daemon's 15 CPU-s in a
-    static mission, profiled)."""
-    x, y, z, w = (float(v) for v in q)
-    n = math.sqrt(x * x + y * y + z * z + w * w) or 1.0
-    x, y, z, w = x / n, y / n, z / n, w / n
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 class MocapError(N3drError):
