@@ -70,5 +70,8 @@ def run(args: argparse.Namespace, config: Any) -> int:
         metrics = reconstruct(dataset, config.nerf, out, console=console, lpips_net=config.evaluation.lpips_net,
                               callbacks=callbacks)
     t = metrics["train"]
-    console.print(f"trained {t['steps']} steps in {t['elapsed_s']:.0f} s ({t['it_per_s']:.1f} it/s); run folder {out}")
+    ph = metrics.get("phases_s") or {}
+    after = ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in ph.items() if v > 0.0)
+    console.print(f"trained {t['steps']} steps in {t['elapsed_s']:.0f} s ({t['it_per_s']:.1f} it/s)"
+                  + (f"; then {after}" if after else "") + f"; run folder {out}")
     return 0

@@ -10,7 +10,8 @@ Outputs in ``OUT`` (default ``SESSION/nerf/``)::
     sfm/                      the non-RT SfM run (when the near-RT model was not reused)
     colmap_world/             the COLMAP model in the world frame (metres); sparse_world.ply its points
     run.json, checkpoints/, renders/test/, orbit.mp4, point_cloud.ply, mesh.ply   the NeRF run (world frame, metres)
-    metrics.json              NeRF metrics + fusion summary + stage timings
+    metrics.json              NeRF metrics + fusion summary + stage timings (timings_s; nerf_eval_export_s
+                              broken down in timings_s["nerf_eval_export_phases_s"]: eval_s, video_s, cloud_s, mesh_s)
     report.md, report/*.png   the illustrated report
 """
 
@@ -83,7 +84,8 @@ def reconstruct_session(session_dir: Path, config: Any, out_dir: Path | None = N
 
     t_nerf = time.perf_counter()
     callbacks = [] if console.is_terminal else [_progress_lines(log)]  # the bar draws only on a terminal
-    metrics = reconstruct(ds, config.nerf, out, console=console, lpips_net=config.evaluation.lpips_net, callbacks=callbacks)
+    metrics = reconstruct(ds, config.nerf, out, console=console, lpips_net=config.evaluation.lpips_net, callbacks=callbacks,
+                          progress=log)
     nerf_s = time.perf_counter() - t_nerf
     refined = out / "transforms.json"
     if refined.exists():
@@ -95,6 +97,8 @@ def reconstruct_session(session_dir: Path, config: Any, out_dir: Path | None = N
         "fusion_s": result.timings_s.get("read_s", 0.0) + result.timings_s.get("fusion_s", 0.0) + fusion_export_s,
         "nerf_train_s": train_s,
         "nerf_eval_export_s": max(nerf_s - train_s, 0.0),
+        # its breakdown (a dict, so that summing the stages above still gives the total)
+        PHASES_KEY: dict(metrics.get("phases_s", {})),
     }
     metrics["fusion"] = result.summary()
     metrics["outputs"] = {"transforms": "transforms.json", "colmap_model": "colmap_world" if cloud else None,
@@ -107,9 +111,27 @@ def reconstruct_session(session_dir: Path, config: Any, out_dir: Path | None = N
     metrics["timings_s"]["report_s"] = time.perf_counter() - t_rep
     metrics["timings_s"]["total_s"] = time.perf_counter() - t0
     write_json(out / "metrics.json", metrics)
-    log(f"done: {out}/report.md, point_cloud.ply, mesh.ply (world frame, metres); timings "
-        + ", ".join(f"{k} {v:.0f}" for k, v in metrics["timings_s"].items()))
+    log(f"done: {out}/report.md, point_cloud.ply, mesh.ply (world frame, metres); timings {format_timings(metrics['timings_s'])}")
     return metrics
+
+
+PHASES_KEY = "nerf_eval_export_phases_s"
+"""The key in ``timings_s`` of the breakdown of ``nerf_eval_export_s`` (``eval_s``, ``video_s``, ``cloud_s``, ``mesh_s``)."""
+
+
+def stage_timings(timings: dict) -> dict[str, float]:
+    """The flat stages of ``timings_s`` (seconds), without the breakdown of ``nerf_eval_export_s``."""
+    return {k: float(v) for k, v in timings.items() if not isinstance(v, dict)}
+
+
+def format_timings(timings: dict) -> str:
+    """``sfm_s 83, …, nerf_eval_export_s 85 (eval 40, video 20, cloud 20, mesh 5), …`` in whole seconds."""
+    parts = []
+    for k, v in stage_timings(timings).items():
+        parts.append(f"{k} {v:.0f}")
+        if k == "nerf_eval_export_s" and timings.get(PHASES_KEY):
+            parts[-1] += " (" + ", ".join(f"{p.removesuffix('_s')} {x:.0f}" for p, x in timings[PHASES_KEY].items()) + ")"
+    return ", ".join(parts)
 
 
 def _progress_lines(log, every_s: float = 30.0):
@@ -125,4 +147,4 @@ def _progress_lines(log, every_s: float = 30.0):
     return cb
 
 
-__all__ = ["FusionError", "is_session", "reconstruct_session"]
+__all__ = ["PHASES_KEY", "FusionError", "format_timings", "is_session", "reconstruct_session", "stage_timings"]

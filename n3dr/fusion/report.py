@@ -3,7 +3,8 @@
 Figures (``OUT/report/``): ``tracks.png`` (UAV tracks top-down, image positions by pose source,
 the object box), ``coverage.png`` (points per region over time, from ``coverage.jsonl``),
 ``residuals.png`` (SfM-vs-UAV distance per image, per UAV, against capture time),
-``renders.png`` (held-out renders beside the captured images) and ``timings.png`` (stages).
+``renders.png`` (held-out renders beside the captured images) and ``timings.png`` (stages; the
+NeRF's evaluation + export bar split into held-out evaluation, video, point cloud and mesh).
 A figure whose data the session lacks is replaced by a sentence saying so.
 """
 
@@ -15,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from n3dr.fusion.fuse import FusionResult
+from n3dr.fusion.reconstruct import PHASES_KEY, stage_timings
 
 UAV_COLOURS = ["#1f77b4", "#d62728", "#2ca02c", "#9467bd"]
 
@@ -139,13 +141,27 @@ def fig_renders(out_dir: Path, metrics: dict, path: Path, max_views: int = 6) ->
     return f"![renders]({path.parent.name}/{path.name})"
 
 
+PHASE_COLOURS = {"eval_s": "#dd8452", "video_s": "#55a868", "cloud_s": "#c44e52", "mesh_s": "#8172b3"}
+"""Segments of the ``nerf_eval_export`` bar in ``timings.png``; what is left of the bar (loading) stays blue."""
+
+
 def fig_timings(timings: dict, path: Path) -> str:
+    """Bars of the stages (seconds); the ``nerf_eval_export`` bar stacked by its phases when they are known."""
     plt = _plt()
-    items = [(k.removesuffix("_s"), v) for k, v in timings.items() if k != "total_s"]
+    flat = stage_timings(timings)
+    items = [(k.removesuffix("_s"), v) for k, v in flat.items() if k != "total_s"]
+    phases = timings.get(PHASES_KEY) or {}
     fig, ax = plt.subplots(figsize=(6.0, 2.6), dpi=110)
     ax.barh([k for k, _ in items], [v for _, v in items], color="#4c72b0")
-    for i, (_, v) in enumerate(items):
+    for i, (k, v) in enumerate(items):
         ax.text(v, i, f" {v:.1f} s", va="center", fontsize=8)
+        if k == "nerf_eval_export" and phases:
+            left = 0.0
+            for name, x in phases.items():
+                ax.barh([i], [x], left=left, color=PHASE_COLOURS.get(name, "#937860"), label=name.removesuffix("_s"))
+                left += x
+    if phases:
+        ax.legend(fontsize=7, loc="lower right", title="eval + export", title_fontsize=7)
     ax.set_xlabel("seconds")
     ax.set_title(f"stage timings (total {timings.get('total_s', sum(v for _, v in items)):.0f} s)")
     fig.tight_layout()
@@ -194,9 +210,16 @@ def write_report(result: FusionResult, metrics: dict, out_dir: Path) -> Path:
               "## Held-out views", ""]
     if test:
         lines += [", ".join(f"{k} {v:.4f}" for k, v in test.items()) + f" (mean of {metrics['test']['n_views']} views)", ""]
+    timings = metrics.get("timings_s", {})
     lines += [fig_renders(out_dir, metrics, figs / "renders.png"), "", "## Timings", "",
-              fig_timings(metrics.get("timings_s", {}), figs / "timings.png"), "",
-              "## Outputs", "", "`transforms.json` (every image, pose source per frame), `colmap_world/` and "
+              fig_timings(timings, figs / "timings.png"), ""]
+    if timings.get(PHASES_KEY):
+        ph = timings[PHASES_KEY]
+        lines += [f"NeRF evaluation + export {timings.get('nerf_eval_export_s', 0.0):.1f} s: held-out evaluation "
+                  f"{ph.get('eval_s', 0.0):.1f} s, orbit video {ph.get('video_s', 0.0):.1f} s, depth point cloud "
+                  f"{ph.get('cloud_s', 0.0):.1f} s, mesh (outlier removal, normals, Poisson) {ph.get('mesh_s', 0.0):.1f} s; "
+                  "the rest is the run's set-up (dataset, model) and its bookkeeping.", ""]
+    lines += ["## Outputs", "", "`transforms.json` (every image, pose source per frame), `colmap_world/` and "
               "`sparse_world.ply` (SfM in the world frame), `point_cloud.ply` and `mesh.ply` (NeRF, world frame, metres), "
               "`renders/test/`, `metrics.json`, `fusion.json`.", ""]
     path = out_dir / "report.md"

@@ -1,12 +1,15 @@
 """Outputs of a trained model: renders, held-out metrics, orbit video, point cloud, Poisson mesh.
 
 Rendering is chunked (``params.eval_chunk`` rays at a time) and runs under ``no_grad``;
-held-out poses are refined with the field frozen before any metric is computed.
+held-out poses are refined with the field frozen before any metric is computed. The slow loops
+(video frames, point-cloud views, Poisson) take an optional ``progress`` callable that gets a
+start line, a line every :data:`n3dr.nerf.progress.EVERY_S` seconds and a done line.
 """
 
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +18,7 @@ import torch
 from n3dr.geometry import CameraIntrinsics, look_at_T_world_cam
 from n3dr.nerf.camera_opt import CameraOptimizer
 from n3dr.nerf.model import NerfModel, RayGenerator
+from n3dr.nerf.progress import PhaseProgress, ProgressFn
 from n3dr.session import atomic_write_bytes, atomic_write_image
 
 
@@ -46,8 +50,12 @@ def render_image(model: NerfModel, rays: RayGenerator, i: int, hw: tuple[int, in
 
 
 def refine_poses(model: NerfModel, images: torch.Tensor, rays: RayGenerator, mode: str, iters: int,
-                 lr: float, rays_per_batch: int, generator: torch.Generator) -> CameraOptimizer:
-    """Fit per-image pose corrections of (held-out) images with the field frozen; returns them."""
+                 lr: float, rays_per_batch: int, generator: torch.Generator,
+                 on_iter: Callable[[int], None] | None = None) -> CameraOptimizer:
+    """Fit per-image pose corrections of (held-out) images with the field frozen; returns them.
+
+    ``on_iter(k)`` is called after iteration k (1-based), e.g. a :meth:`PhaseProgress.step`.
+    """
     n, H, W = images.shape[:3]
     cam = CameraOptimizer(n, mode if mode != "off" else "SO3xR3").to(images.device)  # type: ignore[arg-type]
     opt = torch.optim.Adam([cam.pose_adjustment], lr=lr, eps=1e-15)
@@ -55,7 +63,7 @@ def refine_poses(model: NerfModel, images: torch.Tensor, rays: RayGenerator, mod
     for p in model.parameters():
         p.requires_grad_(False)
     try:
-        for _ in range(iters):
+        for k in range(iters):
             img = torch.randint(0, n, (rays_per_batch,), generator=generator).to(images.device)
             v = torch.randint(0, H, (rays_per_batch,), generator=generator).to(images.device)
             u = torch.randint(0, W, (rays_per_batch,), generator=generator).to(images.device)
@@ -65,6 +73,8 @@ def refine_poses(model: NerfModel, images: torch.Tensor, rays: RayGenerator, mod
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if on_iter is not None:
+                on_iter(k + 1)
     finally:
         for p, r in zip(model.parameters(), req, strict=True):
             p.requires_grad_(r)
@@ -117,8 +127,8 @@ def orbit_poses_norm(T_train_norm: np.ndarray, n_frames: int, distance: float) -
 
 
 def write_orbit_video(model: NerfModel, T_train_norm: np.ndarray, cam: CameraIntrinsics, path: Path,
-                      n_frames: int, distance: float, fps: int = 15) -> Path:
-    """Render an orbit around the object and write it with cv2.VideoWriter (mp4v)."""
+                      n_frames: int, distance: float, fps: int = 15, progress: ProgressFn | None = None) -> Path:
+    """Render an orbit around the object and write it with cv2.VideoWriter (mp4v); ``progress``: lines ``video: …``."""
     import cv2
 
     from n3dr.nerf.trainer import make_ray_generator
@@ -127,13 +137,16 @@ def write_orbit_video(model: NerfModel, T_train_norm: np.ndarray, cam: CameraInt
     poses = orbit_poses_norm(T_train_norm, n_frames, distance)
     rays = make_ray_generator(poses, [pin] * n_frames, model.field.encoding.table.device)
     path.parent.mkdir(parents=True, exist_ok=True)
+    ph = PhaseProgress(progress, "video", n_frames, "frames").start(f"{cam.width}x{cam.height} px → {path.name}")
     vw = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (cam.width, cam.height))
     try:
         for k in range(n_frames):
             r = render_image(model, rays, k, (cam.height, cam.width))
             vw.write((r["rgb"][..., ::-1] * 255 + 0.5).astype(np.uint8))
+            ph.step(k + 1)
     finally:
         vw.release()
+    ph.done()
     return path
 
 
@@ -178,7 +191,8 @@ def depth_point_cloud(model: NerfModel, rays: RayGenerator, hw: tuple[int, int],
                       camera_opt: CameraOptimizer | None, min_accumulation: float = 0.5,
                       max_points: int = 1_000_000, seed: int = 0, *, cams: list[CameraIntrinsics] | None = None,
                       depth_tol: float = 0.03, box: tuple[np.ndarray, np.ndarray] | None = None,
-                      stats: dict | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      stats: dict | None = None, progress: ProgressFn | None = None,
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Points (P, 3), colours (P, 3) and camera centres (P, 3) from rendered median depth, normalised frame.
 
     Keeps pixels with accumulation > ``min_accumulation`` whose point lies in the inner box (and in
@@ -186,10 +200,15 @@ def depth_point_cloud(model: NerfModel, rays: RayGenerator, hw: tuple[int, int],
     a point must also be confirmed by at least one other view and by at least as many as see
     through it (:func:`multiview_consistency`, tolerance ``depth_tol`` normalised units): fog that a
     few training views overfit and surfaces behind it are what that removes. ``stats`` gets counts.
+    ``progress``: lines ``point cloud: …`` (views rendered, then the multi-view check).
     """
     pts, cols, eyes, src = [], [], [], []
     depths, accs, poses = [], [], []
     H, W = hw
+    filt = "object box" if box is not None else ""
+    if cams is not None and len(views) > 1:
+        filt += (" + " if filt else "") + "multi-view check"
+    ph = PhaseProgress(progress, "point cloud", len(views), "views").start(f"{W}x{H} px" + (f", {filt}" if filt else ""))
     for k, i in enumerate(views):
         r = render_image(model, rays, i, hw, camera_opt=camera_opt, appearance_idx=i)
         with torch.no_grad():
@@ -210,10 +229,12 @@ def depth_point_cloud(model: NerfModel, rays: RayGenerator, hw: tuple[int, int],
         depths.append(r["depth"])
         accs.append(r["accumulation"])
         poses.append(T.detach().cpu().numpy())
+        ph.step(k + 1)
     P, C, E, S = np.concatenate(pts), np.concatenate(cols), np.concatenate(eyes), np.concatenate(src)
     if stats is not None:
         stats["points_opaque"] = int(len(P))
     if cams is not None and len(views) > 1:
+        ph.say(f"multi-view check of {len(P)} points against {len(views)} views")
         conf, contra = multiview_consistency(P, S, np.stack(poses), [cams[i] for i in views], np.stack(depths),
                                              np.stack(accs), depth_tol, min_accumulation)
         ok = (conf >= 1) & (conf >= contra)
@@ -223,18 +244,26 @@ def depth_point_cloud(model: NerfModel, rays: RayGenerator, hw: tuple[int, int],
     if len(P) > max_points:
         sel = np.random.default_rng(seed).choice(len(P), max_points, replace=False)
         P, C, E = P[sel], C[sel], E[sel]
+    ph.done(f"{len(P)} points")
     return P, C, E
 
 
 def write_point_cloud_and_mesh(points_w: np.ndarray, colours: np.ndarray, eyes_w: np.ndarray, out_dir: Path,
-                               mesh: bool = True, poisson_depth: int = 8) -> dict:
-    """Statistical outlier removal, normals facing the cameras, ``point_cloud.ply`` and Poisson ``mesh.ply``."""
+                               mesh: bool = True, poisson_depth: int = 8, progress: ProgressFn | None = None) -> dict:
+    """Statistical outlier removal, normals facing the cameras, ``point_cloud.ply`` and Poisson ``mesh.ply``.
+
+    ``progress``: a start line ``mesh: N points, …`` and a done line (Poisson is one call: no lines between).
+    """
     import open3d as o3d
 
     info: dict = {"points_raw": int(len(points_w))}
+    ph = PhaseProgress(progress, "mesh", len(points_w), "points")
     if len(points_w) < 50:
         info["skipped"] = "fewer than 50 opaque points"
+        ph.say(f"skipped: {info['skipped']} ({len(points_w)})")
         return info
+    ph.start("outlier removal, normals" + (f", Poisson depth {poisson_depth}" if mesh else "") + " → point_cloud.ply"
+             + (", mesh.ply" if mesh else ""))
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points_w.astype(np.float64)))
     pcd.colors = o3d.utility.Vector3dVector(colours.astype(np.float64).clip(0, 1))
     pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=20, std_ratio=2.0)
@@ -256,8 +285,10 @@ def write_point_cloud_and_mesh(points_w: np.ndarray, colours: np.ndarray, eyes_w
         o3d.io.write_triangle_mesh(str(out_dir / "mesh.ply"), m)
         info["mesh_vertices"] = int(len(m.vertices))
         info["mesh_triangles"] = int(len(m.triangles))
+    ph.done(f"{info['points']} points" + (f", {info['mesh_vertices']} mesh vertices" if "mesh_vertices" in info else ""))
     return info
 
 
 def write_json(path: Path, obj: dict) -> None:
+    """``obj`` as indented JSON at ``path``, written atomically (numpy scalars as floats)."""
     atomic_write_bytes(path, json.dumps(obj, indent=2, default=float).encode())
