@@ -161,11 +161,11 @@ def fig_timings(timings: dict, path: Path) -> str:
                 ax.barh([i], [x], left=left, color=PHASE_COLOURS.get(name, "#937860"), label=name.removesuffix("_s"))
                 left += x
     if phases:
-        ax.legend(fontsize=7, loc="lower right", title="eval + export", title_fontsize=7)
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.12, 0.5), title="eval + export", title_fontsize=7)
     ax.set_xlabel("seconds")
     ax.set_title(f"stage timings (total {timings.get('total_s', sum(v for _, v in items)):.0f} s)")
     fig.tight_layout()
-    fig.savefig(path)
+    fig.savefig(path, bbox_inches="tight")
     plt.close(fig)
     return f"![timings]({path.parent.name}/{path.name})"
 
