@@ -10,7 +10,6 @@ seconds go to ``metrics.json`` ``phases_s`` (``eval_s``, ``video_s``, ``cloud_s`
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -90,18 +89,16 @@ def _scaled(s: ImageSet, views: list[int], scale: float) -> ImageSet:
 
 def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Console | None = None,
                 lpips_net: str | None = "alex", callbacks: list | None = None,
-                progress: Callable[[str], None] | None = None) -> dict:
+                progress: ProgressFn | None = None) -> dict:
     """Train on ``dataset_dir`` into ``run_dir`` and write metrics.json, renders, video, cloud, mesh.
 
-    ``progress`` gets the post-training phases' lines (default ``console.print``); ``metrics["phases_s"]``
+    ``progress(line)`` gets the post-training phases' lines (default ``console.print``); ``metrics["phases_s"]``
     their seconds: ``eval_s`` (held-out refinement, renders, metrics), ``video_s``, ``cloud_s`` (the
     depth point cloud's renders and checks), ``mesh_s`` (outlier removal, normals, PLY, Poisson); 0.0
     for a phase that did not run.
     """
     console = console or Console(stderr=True)
-    if progress is None:
-        def progress(msg: str) -> None:
-            console.print(msg, highlight=False, soft_wrap=True)
+    say: ProgressFn = progress or (lambda msg: console.print(msg, highlight=False, soft_wrap=True))
     params = resolve_params(cfg)
     splits = load_dataset_dir(Path(dataset_dir), params.max_width_px)
     console.print(f"dataset: {splits.source}; held-out: {len(splits.test) if splits.test else 0} views")
@@ -116,7 +113,7 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
     metrics["phases_s"] = phases_s
     t_phase = time.perf_counter()
     if splits.test is not None:
-        metrics["test"] = evaluate_heldout(tr, splits.test, Path(run_dir) / "renders" / "test", lpips_net, progress)
+        metrics["test"] = evaluate_heldout(tr, splits.test, Path(run_dir) / "renders" / "test", lpips_net, say)
         m = metrics["test"]["mean"]
         console.print("held-out: " + ", ".join(f"{k} {v:.4f}" for k, v in m.items()))
         phases_s["eval_s"] = time.perf_counter() - t_phase
@@ -128,7 +125,7 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
     if cfg.export_video:
         t_phase = time.perf_counter()
         E.write_orbit_video(tr.model, T4, cam0, run_dir / "orbit.mp4", cfg.video_frames, params.camera_distance,
-                            progress=progress)
+                            progress=say)
         phases_s["video_s"] = time.perf_counter() - t_phase
     if cfg.export_mesh:
         t_phase = time.perf_counter()
@@ -146,11 +143,11 @@ def reconstruct(dataset_dir: Path, cfg: NerfConfig, run_dir: Path, console: Cons
         box = object_box_norm(splits.train.meta, tr.norm)
         P, C, eyes = E.depth_point_cloud(tr.model, small.rays, small.hw, list(range(len(views))), None,
                                          cams=small.intrinsics if box is None else None, box=box, stats=stats,
-                                         progress=progress)
+                                         progress=say)
         phases_s["cloud_s"] = time.perf_counter() - t_phase
         t_phase = time.perf_counter()
         metrics["export"] = E.write_point_cloud_and_mesh(tr.norm.points_to_world(P), C, tr.norm.points_to_world(eyes), run_dir,
-                                                         progress=progress)
+                                                         progress=say)
         metrics["export"].update(stats)
         phases_s["mesh_s"] = time.perf_counter() - t_phase
     E.write_json(run_dir / "metrics.json", metrics)
