@@ -252,16 +252,37 @@ class NerfModel(nn.Module):
 
         A density-only pass (no gradient) over the candidate samples (R, K); the samples it drops
         would get weights < ``min_transmittance`` and cost a full forward and backward pass each.
+        The pass walks the samples front to back in chunks of :data:`ERT_CHUNK` columns and
+        evaluates a chunk only on the rays still transparent before it: a ray that has met an opaque
+        surface drops everything behind it, so the field is never asked for those densities (the
+        same mask as one pass over every sample, up to the rounding of the running sum; on the
+        printed block 2 minutes in, a third of the one pass's samples lay behind the termination
+        point). Valid samples come first in each row (:func:`compact_occupied`), so most rays end
+        within the first chunk.
         """
         R, K = valid.shape
-        mid = 0.5 * (t0 + t1)
-        x = (o.detach()[:, None, :] + d.detach()[:, None, :] * mid[..., None]).reshape(-1, 3)
-        vf = valid.reshape(-1)
-        dens = torch.zeros(R * K, device=o.device)
-        dens[vf] = self.field.density(x[vf]).float()
-        sd = dens.reshape(R, K) * (t1 - t0)
-        before = torch.cumsum(sd, dim=-1) - sd  # optical depth before each sample
-        return valid & (before < -math.log(min_transmittance))
+        max_depth = -math.log(min_transmittance)
+        keep = torch.zeros_like(valid)
+        depth = torch.zeros(R, device=o.device)  # optical depth in front of the current chunk
+        o, d = o.detach(), d.detach()
+        rows = torch.nonzero(valid[:, 0] if K else valid.new_zeros(R), as_tuple=True)[0]
+        for c0 in range(0, K, ERT_CHUNK):
+            if rows.numel() == 0:
+                break
+            c1 = min(c0 + ERT_CHUNK, K)
+            v = valid[rows, c0:c1]  # (r, c)
+            a, b = t0[rows, c0:c1], t1[rows, c0:c1]
+            x = o[rows, None, :] + d[rows, None, :] * (0.5 * (a + b))[..., None]
+            dens = torch.zeros(v.shape, device=o.device)
+            dens[v] = self.field.density(x[v]).float()
+            sd = dens * (b - a)
+            before = depth[rows, None] + torch.cumsum(sd, dim=-1) - sd
+            keep[rows, c0:c1] = v & (before < max_depth)
+            depth[rows] += sd.sum(dim=-1)
+            # go on with the rays still transparent that have samples behind this chunk
+            if c1 < K:
+                rows = rows[(depth[rows] < max_depth) & valid[rows, c1]]
+        return keep
 
     def _background(self, o: Tensor, d: Tensor, rgb: Tensor, weights: Tensor) -> Tensor:
         kind = self.params.background
@@ -302,6 +323,13 @@ class NerfModel(nn.Module):
                               occupied_too=p.occ_update_occupied)
         return self.occupancy.update(self.field.density, self.occupancy.from_unit, p.occ_update_fraction, generator,
                                      occupied_too=p.occ_update_occupied)
+
+
+ERT_CHUNK = 48
+"""Samples per ray evaluated at a time by :meth:`NerfModel._early_termination`. Printed block, cpu
+preset, 2 minutes in (up to 96 samples per ray, ~20 of them in front of the termination point),
+median step time over 24 alternating rounds of 5 steps in one process: one pass 141.7 ms, chunks of
+48 136.1 ms, chunks of 16 139.3 ms (each chunk is a separate field call with its own fixed costs)."""
 
 
 class RayGenerator(nn.Module):
