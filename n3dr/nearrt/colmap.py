@@ -13,8 +13,12 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
+import sys
+import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +30,44 @@ from n3dr.nearrt.jobs import CameraSpec
 
 with contextlib.suppress(Exception):  # keep COLMAP's glog chatter out of the terminal
     pycolmap.logging.minloglevel = 2  # type: ignore[attr-defined]
+
+_GLOG_INFO = re.compile(rb"I\d{8} \d{2}:\d{2}:\d{2}\.\d+ +\d+ [\w.]+:\d+\] ")
+"""A glog INFO line's prefix (``I20261217 13:31:39.567464 140162218863488 bundle_adjustment.cc:46] ``)."""
+
+
+@contextlib.contextmanager
+def quiet_colmap_info() -> Iterator[None]:
+    """Drop COLMAP's INFO lines written to the process's stderr inside the block, keep the rest.
+
+    ``pycolmap.bundle_adjustment`` (pycolmap 4.2) prints its heading and timer as glog INFO lines
+    whatever ``pycolmap.logging.minloglevel`` or ``GLOG_minloglevel`` say; they would land in the
+    middle of ``n3dr reconstruct``'s log and on the mission dashboard. File descriptor 2 goes to a
+    temporary file for the block; afterwards every line that is not an INFO line (warnings,
+    errors, anything written to the descriptor) is written back in order. Nothing is lost when the
+    block raises. Without a file descriptor 2 the block runs as is.
+    """
+    fd = 2  # glog writes to the descriptor, whatever sys.stderr is
+    try:
+        os.fstat(fd)
+    except OSError:  # no stderr at all
+        yield
+        return
+    with contextlib.suppress(Exception):
+        sys.stderr.flush()
+    saved = os.dup(fd)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), fd)
+        try:
+            yield
+        finally:
+            with contextlib.suppress(Exception):
+                sys.stderr.flush()
+            os.dup2(saved, fd)
+            os.close(saved)
+            tmp.seek(0)
+            kept = b"".join(line for line in tmp.read().splitlines(keepends=True) if not _GLOG_INFO.match(line))
+            if kept:
+                os.write(fd, kept)
 
 
 def camera_from_spec(spec: CameraSpec, camera_id: int = 0) -> Any:

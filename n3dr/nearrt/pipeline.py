@@ -569,6 +569,15 @@ class SfmPipeline(RefinerMixin):
             except TimeoutError:
                 raise SfmError(f"merge waited more than {self.cfg.merge_timeout_s} s for its images") from None
             t_images = time.monotonic()
+            # frames submitted after the trigger whose registration is already done (the other UAV's
+            # image of the same moment, typically) are in the live model this merge writes: they join
+            # its batch instead of waiting for their own trigger, which can come a second or more later
+            # (their UAV's predicted run end; session 25's demo: 3 of 37 decisions, 1.2-1.45 s of trigger
+            # delay each). The merge's latency stays that of its own last image (``t_last_in``).
+            late = [p for p in self._since_merge if p.done.done()]
+            if late:
+                self._since_merge = [p for p in self._since_merge if not p.done.done()]
+                batch = batch + late
             it = self._iteration
             self._iteration += 1
             out = self.merges_dir / f"{it:04d}"

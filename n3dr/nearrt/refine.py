@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pycolmap
 
-from n3dr.nearrt.colmap import T_world_cam_of
+from n3dr.nearrt.colmap import T_world_cam_of, quiet_colmap_info
 from n3dr.nearrt.jobs import RefineJob, RefineResult
 
 
@@ -39,7 +39,8 @@ def refine_snapshot(job: RefineJob) -> RefineResult:
     o.ceres.solver_options.num_threads = 1
     o.ceres.solver_options.max_num_iterations = int(job.max_iterations)
     o.ceres.solver_options.max_solver_time_in_seconds = float(job.max_time_s)
-    pycolmap.bundle_adjustment(rec, o)
+    with quiet_colmap_info():  # its heading and timer lines ignore minloglevel
+        pycolmap.bundle_adjustment(rec, o)
     after = np.array([T_world_cam_of(rec.image(i))[:3, 3] for i in ids])
     if len(ids) >= 3:
         sim = pycolmap.estimate_sim3d(after, before)

@@ -3,6 +3,7 @@ the OpenCV SIFT backend's COLMAP conventions."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import cv2
@@ -10,7 +11,7 @@ import numpy as np
 import pycolmap
 
 from n3dr.nearrt import features, live, refine
-from n3dr.nearrt.colmap import T_world_cam_of
+from n3dr.nearrt.colmap import T_world_cam_of, quiet_colmap_info
 from n3dr.nearrt.config import SfmConfig
 from n3dr.nearrt.jobs import RefineJob
 
@@ -55,6 +56,36 @@ def test_refine_snapshot_lowers_error_and_keeps_the_frame(tmp_path: Path) -> Non
     # the free gauge of plain BA is undone: the cameras stay where the snapshot had them
     # (the camera centres of the synthetic scene are several units apart; 1e-3 is far below)
     assert np.abs(_centres(ref) - _centres(noisy)).max() < 1e-3 * np.ptp(_centres(noisy))
+
+
+def test_the_refiners_ba_keeps_colmaps_info_lines_off_stderr(tmp_path: Path, capfd) -> None:
+    # pycolmap 4.2's bundle_adjustment prints "=== Global bundle adjustment ===" and its timer as
+    # glog INFO lines whatever minloglevel says: they landed in `n3dr reconstruct`'s log
+    noisy = _perturbed(_synthetic(), 0.05, seed=3)
+    (tmp_path / "snap").mkdir()
+    noisy.write(str(tmp_path / "snap"))
+    capfd.readouterr()
+    refine.refine_snapshot(RefineJob(str(tmp_path / "snap"), str(tmp_path / "ref"), 20, 30.0))
+    err = capfd.readouterr().err
+    assert "bundle adjustment" not in err.lower() and "Elapsed time" not in err
+
+
+def test_quiet_colmap_info_drops_only_info_lines_and_keeps_order(capfd) -> None:
+    capfd.readouterr()
+    with quiet_colmap_info():
+        os.write(2, b"I20261217 13:31:39.567464 140162218863488 bundle_adjustment.cc:46] === Global bundle adjustment ===\n")
+        os.write(2, b"W20261217 13:31:39.600000 140162218863488 bundle_adjustment.cc:99] a warning stays\n")
+        os.write(2, b"plain text from C stays\n")
+        os.write(2, b"I20261217 13:31:39.985184 140162218863488 timer.cc:90] Elapsed time: 0.007 [minutes]\n")
+    assert capfd.readouterr().err == "W20261217 13:31:39.600000 140162218863488 bundle_adjustment.cc:99] a warning stays\nplain text from C stays\n"
+    try:  # a block that raises loses none of what it wrote, and stderr is back afterwards
+        with quiet_colmap_info():
+            os.write(2, b"E20261217 13:31:40.000000 1 x.cc:1] an error\n")
+            raise RuntimeError("boom")
+    except RuntimeError:
+        pass
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err == "E20261217 13:31:40.000000 1 x.cc:1] an error\nafter\n"
 
 
 def test_adopt_copies_refined_poses_and_points_through_later_alignments(tmp_path: Path) -> None:
