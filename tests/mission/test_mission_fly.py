@@ -22,12 +22,15 @@ def _transitions(events: list[dict], uav: int) -> list[str]:
     return [e["to"] for e in events if e["event"] == "state" and e["uav"] == uav]
 
 
-def _check_last_image_triggers(session: Path, events: list[dict], *, min_right: float, min_flagged: float) -> None:
+def _check_last_image_triggers(session: Path, events: list[dict], *, min_right: float, min_flagged: float,
+                               require_merges: bool = True) -> None:
     """The recorder flags a scan image as its section's last when the UAV's next capture lies beyond the
     boundary, and that image triggers the section's merge (``last_image``) at once — not when the pose
-    feed later sees the crossing (``section``, the fallback: reversals, a new plan)."""
+    feed later sees the crossing (``section``, the fallback: reversals, a new plan). ``require_merges``
+    False: a dynamic mission whose merges were all triggered by predicted run ends (``run_end``, which
+    fire first when a UAV's next capture would be skipped) may have none; the flags are still checked."""
     merges = [e for e in events if e["event"] == "sfm_update" and e["trigger"] == "last_image"]
-    assert merges, [e["trigger"] for e in events if e["event"] == "sfm_update"]
+    assert merges or not require_merges, [e["trigger"] for e in events if e["event"] == "sfm_update"]
     # triggered when the image is submitted: before, the pose feed saw the crossing one capture interval
     # later (0.2-0.8 s measured, the largest part of the loop latency)
     assert all(e["trigger_delay_s"] < 0.05 for e in merges), [round(e["trigger_delay_s"], 3) for e in merges]
@@ -156,7 +159,8 @@ def test_dynamic_two_uav_mission_terminates_by_coverage_before_its_budget(sessio
     # a merge triggered from the pose feed: a section left, a section's last image, or (since stop 22) a
     # run's end predicted from the pose feed — which takes most merges, so a mission may have no other
     assert any(e["event"] == "sfm_update" and e["trigger"] in ("section", "last_image", "run_end") for e in events)
-    _check_last_image_triggers(session, events, min_right=0.5, min_flagged=0.5)
+    # (session 25: on a slower day every merge of this mission was a run end: no last_image merge at all)
+    _check_last_image_triggers(session, events, min_right=0.5, min_flagged=0.5, require_merges=False)
     # frames in a region the latest decision has covered are not stored (the budget goes to the rest);
     # the 3 s no-image valve may let a few through
     # and a slow orbit's way back does not photograph the same positions again (revisit). Either
