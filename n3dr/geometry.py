@@ -71,7 +71,6 @@ def R_to_rpy(R: np.ndarray) -> tuple[float, float, float]:
     return float(roll), float(pitch), float(yaw)
 
 
-
 def quat_xyzw_to_rpy(q: tuple[float, float, float, float]) -> tuple[float, float, float]:
     """``(roll, pitch, yaw)`` rad (intrinsic Z-Y-X, :func:`R_to_rpy`) of a quaternion
     (x, y, z, w), in closed form: every pose of the stream (~100 Hz per body) goes through it on the

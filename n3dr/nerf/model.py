@@ -261,11 +261,13 @@ class NerfModel(nn.Module):
         within the first chunk.
         """
         R, K = valid.shape
-        max_depth = -math.log(min_transmittance)
         keep = torch.zeros_like(valid)
+        if K == 0:
+            return keep
+        max_depth = -math.log(min_transmittance)
         depth = torch.zeros(R, device=o.device)  # optical depth in front of the current chunk
         o, d = o.detach(), d.detach()
-        rows = torch.nonzero(valid[:, 0] if K else valid.new_zeros(R), as_tuple=True)[0]
+        rows = torch.nonzero(valid[:, 0], as_tuple=True)[0]
         for c0 in range(0, K, ERT_CHUNK):
             if rows.numel() == 0:
                 break
