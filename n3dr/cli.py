@@ -6,7 +6,9 @@ Each subcommand lives in ``n3dr/commands/<name>.py`` and exposes:
 * ``add_arguments(parser)`` — its own flags (imports there must stay light: no torch,
   pycolmap or open3d at module level, so that ``--help`` is instant);
 * ``config_overrides(args) -> dict`` (optional) — dotted config keys set by its flags;
-* ``run(args, config) -> int`` — the work; heavy imports go inside.
+* ``run(args, config) -> int`` — the work; heavy imports go inside;
+* ``SINGLE_THREAD_BLAS = True`` (optional) — an event-loop process whose numpy work is small:
+  its BLAS pool is pinned to one thread before numpy loads (:mod:`n3dr.threads`).
 """
 
 from __future__ import annotations
@@ -76,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     mod = modules[args.command]
+    if getattr(mod, "SINGLE_THREAD_BLAS", False):
+        from n3dr.threads import pin_blas_threads
+
+        pin_blas_threads()
     try:
         from n3dr.config import load_config
 

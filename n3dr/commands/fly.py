@@ -14,6 +14,9 @@ import argparse
 from typing import Any
 
 HELP = "fly the mission: drones scan the object, near-RT SfM, coverage planning, land"
+# the daemon is an event loop with small numpy work: OpenBLAS spinning on the second core
+# would take it from the SfM workers (n3dr.threads)
+SINGLE_THREAD_BLAS = True
 DESCRIPTION = __doc__.split("\n\n", 1)[1].strip() if __doc__ else HELP
 
 

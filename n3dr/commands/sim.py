@@ -11,6 +11,9 @@ import argparse
 from typing import Any
 
 HELP = "run the virtual lab alone: simulated Crazyflies (CRTP/UDP) and AI-decks (CPX/TCP)"
+# the lab renders on one thread per camera: a spinning OpenBLAS pool took another half core
+# (0.97 → 0.47 cores with both cameras streaming; n3dr.threads)
+SINGLE_THREAD_BLAS = True
 DESCRIPTION = __doc__.split("\n\n", 1)[1].strip() if __doc__ else HELP
 
 
