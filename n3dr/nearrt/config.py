@@ -103,6 +103,10 @@ class SfmConfig(Section):
     match_loop_max: int = Field(12, ge=0, description="Without a position prior: at most this many loop-closure candidates.")
     verify_max_error_px: float = Field(4.0, gt=0.0, description="RANSAC threshold of two-view verification, pixels.")
     verify_min_inliers: int = Field(15, ge=5, description="Minimum verified matches for an image pair to count.")
+    verify_min_ransac_trials: int = Field(
+        20, ge=1,
+        description="Floor of the trials of each two-view RANSAC (F, E and H; COLMAP's default is 100). The trial count a 0.999 confidence needs for the pair's inlier ratio still applies above it: neighbouring frames' pairs are ~99 % inliers, so 100 trials were a fixed 9 ms per pair; 20 take 3.3 ms with the same inliers (docs/sfm.md).",
+    )
     pair_prior_max_epipolar_px: float = Field(
         8.0, ge=0.0,
         description="A verified pair of two images with accurate pose priors (position source in PRIOR_CHECK_SOURCES: optitrack) is rejected when its inliers lie a median of more than this from the priors' epipolar lines, pixels (0: off). Catches look-alike views that verify (tall, two rings: one 170-inlier pair across the rings, 20+ px off, deformed the model).",

@@ -273,6 +273,7 @@ def match_image(job: MatchJob) -> MatchResult:
     tvo = pycolmap.TwoViewGeometryOptions()
     tvo.min_num_inliers = int(job.settings.min_inliers)
     tvo.ransac.max_error = float(job.settings.max_error_px)
+    tvo.ransac.min_num_trials = int(job.settings.min_ransac_trials)
     pairs: list[tuple[str, str, np.ndarray, Any]] = []
     rejected = 0
     check = job.settings.prior_max_epipolar_px > 0 and job.prior_T is not None

@@ -107,6 +107,8 @@ class MatchSettings:
     prior_max_epipolar_px: float = 0.0
     """A verified pair whose inliers lie a median of more than this from the epipolar lines of
     the two images' pose priors is rejected (0: no check; only priors accurate enough are sent)."""
+    min_ransac_trials: int = 100
+    """Floor of each two-view RANSAC's trials (COLMAP's default 100; the confidence sets the rest)."""
 
 
 @dataclass(frozen=True)

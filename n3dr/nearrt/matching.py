@@ -46,7 +46,9 @@ def match_descriptors(
     b /= np.maximum(np.linalg.norm(b, axis=1, keepdims=True), 1e-12)
     sim = (a @ b.T)[:, :n2]  # (N1, N2) cosine similarity (a view with a padded stride)
     rows = np.arange(n1)
-    back = np.argmax(sim, axis=0) if cross_check else None  # (N2,) best of each desc2
+    # cross check by value: row i is the best of its best column when it attains that column's
+    # maximum (a max along axis 0 is ~8x cheaper than an argmax there: 0.15 vs 1.3 ms at 1024²)
+    col_best = sim.max(axis=0) if cross_check else None  # (N2,)
     best = np.argmax(sim, axis=1)  # (N1,)
     s_best = sim[rows, best]
     if n2 >= 2:
@@ -59,6 +61,11 @@ def match_descriptors(
         ang_second = np.full(n1, np.pi)
     ang_best = np.arccos(np.clip(s_best, -1.0, 1.0))
     ok = (ang_best <= max_distance_rad) & (ang_best < max_ratio * ang_second)
-    if back is not None:
-        ok &= back[best] == rows
+    if col_best is not None:
+        ok &= s_best >= col_best[best]
+        # ties: argmax's rule, the first row of a column only
+        i = np.flatnonzero(ok)
+        _, first = np.unique(best[i], return_index=True)
+        ok[:] = False
+        ok[i[first]] = True
     return np.stack([rows[ok], best[ok]], axis=1).astype(np.uint32)

@@ -166,7 +166,8 @@ class SfmPipeline(RefinerMixin):
             roi_outside_fraction=cfg.roi_outside_fraction,
             roi_contrast_threshold=cfg.roi_contrast_threshold,
         )
-        self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers, cfg.pair_prior_max_epipolar_px)
+        self._match_settings = MatchSettings(cfg.verify_max_error_px, cfg.verify_min_inliers, cfg.pair_prior_max_epipolar_px,
+                                             cfg.verify_min_ransac_trials)
         self._keys: set[str] = set()
         self._digests: dict[str, str] = {}
         self._last_checked: asyncio.Future[None] | None = None

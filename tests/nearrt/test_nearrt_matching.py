@@ -38,6 +38,17 @@ def test_ratio_test_rejects_ambiguous_and_empty() -> None:
     assert len(match_descriptors(d1, far)) == 0
 
 
+def test_cross_check_keeps_one_row_per_column_like_argmax() -> None:
+    # two identical query descriptors tie for one target: only the first is its mutual best
+    rng = np.random.default_rng(2)
+    d2 = _desc(rng, 50)
+    d1 = np.vstack([d2[7], d2[7], d2[3]])
+    m = match_descriptors(d1, d2)
+    assert m.tolist() == [[0, 7], [2, 3]]
+    # without the cross check both rows keep their (shared) best
+    assert match_descriptors(d1, d2, cross_check=False).tolist() == [[0, 7], [1, 7], [2, 3]]
+
+
 def test_section_trigger_fires_on_change_with_enough_images() -> None:
     t = MergeTrigger(idle_merge_s=5.0, min_images=2)
     assert t.on_frame(0, 0, 0.0) is None
