@@ -16,6 +16,10 @@ class FlightConfig(Section):
         16.0, gt=0.1, le=90.0,
         description="Dynamic policies: an image is stored when its UAV moved at least this orbit arc (radius x angle) or turned this much since its last stored image (about 20 degrees apart with the lab's 5 fps frames at 0.3 m/s; the planner's arc rule, planning.view_max_gap_deg / view_max_ring_gap_deg, asks for no larger holes).",
     )
+    lowest_ring_capture_spacing_deg: float | None = Field(
+        None, gt=0.1, le=90.0,
+        description="Dynamic policies on orbit plans with several rings: the capture spacing on each UAV's lowest ring (the object's lowest parts and down-facing relief are seen from there only); none: capture_spacing_deg everywhere.",
+    )
     capture_in_covered_regions: bool = Field(
         False,
         description="Dynamic policies: also store images where the latest coverage decision already has the region covered (S_k >= tau_k), e.g. flying through it to the next region; off: those frames are skipped (counted as covered_region), the budget goes to regions still uncovered.",

@@ -121,6 +121,9 @@ class MissionDaemon(ClosedLoop, UavTasks):
             covered=None if self.policy == "static" or f.capture_in_covered_regions else self._in_covered_region,
             novel_only=self.policy != "static" and f.capture_novel_only, on_run_end=self._on_run_end,
             ring_change_tolerance_m=RING_CHANGE_TOLERANCE_M if self.policy != "static" and self.orbit.n_rings > 1 else None,
+            lowest_ring_m=[min(self.orbit.altitude_m(i, r) for r in range(self.orbit.n_rings)) for i in range(n)],
+            lowest_ring_spacing_rad=None if f.lowest_ring_capture_spacing_deg is None
+            else math.radians(f.lowest_ring_capture_spacing_deg),
         )
         self._run_ended: set[int] = set()
         """UAVs whose run of new images ended (``FrameRecorder.on_run_end``), merged once their last

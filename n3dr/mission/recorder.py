@@ -71,8 +71,15 @@ class FrameRecorder:
                  on_stored: Callable[[StoredFrame], None], capture_latency_s: float = 0.0,
                  center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25,
                  covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
-                 on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None) -> None:
+                 on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None,
+                 lowest_ring_m: list[float] | None = None, lowest_ring_spacing_rad: float | None = None) -> None:
         self.session = session
+        self.lowest_ring_m = lowest_ring_m
+        self.lowest_ring_spacing_rad = lowest_ring_spacing_rad
+        """Dynamic policies on an orbit plan with several rings: the capture spacing of frames taken
+        within ``ring_change_tolerance_m`` of UAV ``i``'s lowest ring altitude ``lowest_ring_m[i]``
+        (None: ``spacing_rad`` everywhere). The object's lowest parts and its down-facing relief are
+        seen from there only."""
         self.ring_change_tolerance_m = ring_change_tolerance_m
         """Dynamic policies on an orbit plan with several rings: a scan frame taken while the UAV's
         height is farther than this from its set-point's (it climbs or descends to another ring) is
@@ -184,6 +191,14 @@ class FrameRecorder:
             if self.on_run_end is not None:
                 self.on_run_end(uav)
 
+    def spacing_at(self, uav: int, pos: tuple[float, float, float]) -> float:
+        """The capture spacing (rad) of a frame of ``uav`` taken at ``pos``: the lowest ring's or ``spacing_rad``."""
+        if self.lowest_ring_spacing_rad is None or self.lowest_ring_m is None or self.ring_change_tolerance_m is None:
+            return self.spacing_rad
+        if abs(pos[2] - self.lowest_ring_m[uav]) <= self.ring_change_tolerance_m:
+            return self.lowest_ring_spacing_rad
+        return self.spacing_rad
+
     @property
     def dynamic(self) -> bool:
         """The dynamic skips (covered region, revisit) are on: a UAV's run of new images can end."""
@@ -195,7 +210,7 @@ class FrameRecorder:
             return False
         earlier = history.at(t_mono - self.motion_window_s)
         stored = self._stored_m[uav][:-1]  # the last image is the one the next capture is spaced from
-        return run_ends(pos, None if earlier is None else earlier[0], self.center_m, self.radius_m, self.spacing_rad,
+        return run_ends(pos, None if earlier is None else earlier[0], self.center_m, self.radius_m, self.spacing_at(uav, pos),
                         stored_m=stored if self.novel_only and not self.stalled() else None, covered=self.covered,
                         earlier_s=self.motion_window_s, frame_interval_s=self.counts[uav].frame_interval_s)
 
@@ -240,12 +255,12 @@ class FrameRecorder:
         # held in an arc hole narrower than twice the spacing from its last image can fill it (measured:
         # a 29.7° hole on printed's side ring, the UAV's last image 14.6° from where its slow orbit
         # turned, 16° spacing: nothing stored for 70 s, the mission ended on its time limit)
-        spacing = 0.5 * self.spacing_rad if self.novel_only and pilot.state == PilotState.SCAN and self.stalled() \
-            else self.spacing_rad
+        base = self.spacing_at(uav, pos)
+        spacing = 0.5 * base if self.novel_only and pilot.state == PilotState.SCAN and self.stalled() else base
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, spacing):
             return self._skip(uav, "spacing")
         if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
-                and revisits(self._stored_m[uav], pos, self.radius_m, self.spacing_rad):
+                and revisits(self._stored_m[uav], pos, self.radius_m, base):
             return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()
@@ -299,7 +314,7 @@ class FrameRecorder:
         earlier = history.at(t_exposure_mono - self.motion_window_s)
         if earlier is None:
             return False
-        nxt = next_capture_position(pos, earlier[0], self.center_m, self.radius_m, self.spacing_rad,
+        nxt = next_capture_position(pos, earlier[0], self.center_m, self.radius_m, self.spacing_at(uav, pos),
                                     earlier_s=self.motion_window_s, frame_interval_s=self.counts[uav].frame_interval_s)
         return nxt is not None and self.section_of(nxt) != section
 

@@ -175,6 +175,10 @@ class SfmConfig(Section):
         "auto",
         description="The model counts as broken when the median camera-to-prior distance exceeds this, metres; auto: by the position sources of the images (optitrack 0.05, any other 0.5; n3dr.nearrt.config.BREAK_PRIOR_ERROR_AUTO_M).",
     )
+    resolve_min_fraction_off_priors: float = Field(
+        0.5, gt=0.0, le=1.0,
+        description="A re-solve that fits the priors replaces a live model that is off them (median camera-to-prior distance above break_max_prior_error_m at the last merge) when it registered at least this fraction of the live model's images (otherwise: at least as many); the rest register into it again. Session 26: broken static models 0.12-0.26 m off their OptiTrack priors were kept for the whole mission because each re-solve registered 1-6 images fewer.",
+    )
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = Field(
         "PINHOLE", description="COLMAP camera model for cameras with known intrinsics."
     )

@@ -392,6 +392,7 @@ class LiveModel(BootstrapMixin, ResolveMixin):
         ):
             self.refine_global()  # a small model: tens of ms, so the merge writes it adjusted
         frame, err = self._align()
+        self._live_prior_err = err
         reason = self._break_reason(err)
         requested = False
         if reason is not None and iteration >= 0:  # solved in the refiner process (:mod:`~n3dr.nearrt.resolve`)

@@ -9,10 +9,11 @@ position priors: :meth:`ResolveMixin._broken`) does not solve it there: it asks 
 2. runs :func:`resolve_database` (``pycolmap.incremental_mapping`` on the copy) in the refiner
    process, while the owner keeps registering into and serving the live model,
 3. hands the result back (:meth:`ResolveMixin.resolve_done`). It replaces the live model only
-   when it registered at least as many of the copy's images as the live model has and fits
-   the position priors (median camera-to-prior distance within the broken-model threshold,
-   after the best similarity); otherwise the live model is kept and the next merge's reason
-   says why. Images registered in the live model after the copy are registered again into the
+   when it registered at least as many of the copy's images as the live model has — at least
+   ``sfm.resolve_min_fraction_off_priors`` of them when the live model itself is off its priors
+   at the last merge — and fits the position priors (median camera-to-prior distance within the
+   broken-model threshold, after the best similarity); otherwise the live model is kept and the
+   next merge's reason says why. Images registered in the live model after the copy are registered again into the
    adopted one, first thing in the next registration call.
 
 Measured before this (session 20, 2 cores): a re-solve on the merge path took 1.9–2.9 s of
@@ -22,6 +23,7 @@ Measured before this (session 20, 2 cores): a re-solve on the merge path took 1.
 from __future__ import annotations
 
 import contextlib
+import math
 import shutil
 import sqlite3
 import time
@@ -92,6 +94,8 @@ class ResolveMixin:
         """Images in the database when the last re-solve started / registered when it ended
         (a further re-solve waits for growth)."""
         self.resolve_rejected = ""
+        self._live_prior_err: float | None = None
+        """The live model's median camera-to-prior distance at the last merge (None: not aligned)."""
         """Why the last re-solve was not adopted ("" when it was, or none ran)."""
         self.resolve_running = False
         """A re-solve was asked for and its result is not back yet."""
@@ -186,6 +190,10 @@ class ResolveMixin:
         rec = pycolmap.Reconstruction(model_dir) if model_dir else None
         live_reg = set(self.rec.reg_image_ids()) if self.rec is not None else set()
         need = max(3, len(live_reg & self._resolve_ids))
+        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
+        live_off = bool(self.prior_of) and self._live_prior_err is not None and self._live_prior_err > limit
+        if live_off:  # its cameras are in the wrong places: a re-solve on its priors is better with fewer
+            need = max(3, math.ceil(self.cfg.resolve_min_fraction_off_priors * need))
         if rec is None or rec.num_reg_images() < need:
             got = 0 if rec is None else rec.num_reg_images()
             self.resolve_rejected = failure or f"re-solve registered {got} < {need} images: kept the live model"
@@ -202,7 +210,8 @@ class ResolveMixin:
         self.fresh |= live_reg - reg  # registered after the copy: back into the model first
         self._global_num_reg = rec.num_reg_images()
         self._resolved_reg = self._num_reg()
-        self._resolve_note = f"re-solve adopted ({rec.num_reg_images()} registered)"
+        self._resolve_note = f"re-solve adopted ({rec.num_reg_images()} registered)" + (
+            f"; the live model ({len(live_reg)} registered) was {self._live_prior_err:.2f} m off its priors" if live_off else "")
         self._resolve_adopted = True
         return tuple(rec.image(i).name for i in sorted(reg - live_reg))
 

@@ -96,3 +96,23 @@ def test_frames_on_the_way_to_another_ring_are_skipped() -> None:
     on_ring = SimpleNamespace(state=PilotState.SCAN, target=(*_at(30.0)[:2], 1.12, 0.0))  # 2 cm: on its ring
     asyncio.run(rec._handle(0, frame, on_ring, h))
     assert rec.counts[0].skipped == {"between_rings": 1, "spacing": 2}
+
+
+def test_the_lowest_ring_has_its_own_capture_spacing() -> None:
+    """``mission.flight.lowest_ring_capture_spacing_deg``: within the ring tolerance of a UAV's lowest
+    ring altitude (UAV 1 flies 10 cm higher) the spacing is the lowest ring's; elsewhere, and when
+    off, the general one; the revisit rule on that ring uses it too."""
+    rec = _recorder([])
+    assert rec.spacing_at(0, _at(0.0, z=1.0)) == math.radians(16)  # off
+    rec.ring_change_tolerance_m, rec.lowest_ring_m, rec.lowest_ring_spacing_rad = 0.05, [1.0, 1.1], math.radians(11)
+    assert rec.spacing_at(0, _at(0.0, z=1.03)) == math.radians(11)
+    assert rec.spacing_at(0, _at(0.0, z=1.33)) == math.radians(16)  # the upper ring
+    assert rec.spacing_at(1, _at(0.0, z=1.0)) == math.radians(16)  # UAV 1's lowest ring is at 1.1 m
+    assert rec.spacing_at(1, _at(0.0, z=1.1)) == math.radians(11)
+    # a frame 13 degrees on from UAV 0's last image: stored on the lowest ring, too close on the upper one
+    from n3dr.mission.geometry import moved_enough, revisits
+
+    assert moved_enough((_at(0.0), 0.0), (_at(13.0), 0.0), 0.6, rec.spacing_at(0, _at(13.0)))
+    assert not revisits([_at(0.0)], _at(13.0), 0.6, rec.spacing_at(0, _at(13.0)))
+    up = _at(13.0, z=1.33)
+    assert not moved_enough((_at(0.0, z=1.33), 0.0), (up, 0.0), 0.6, rec.spacing_at(0, up))

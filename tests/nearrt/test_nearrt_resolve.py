@@ -90,7 +90,7 @@ def test_the_resolve_job_solves_a_consistent_copy_of_the_database(tmp_path: Path
     lm.close()
 
 
-@pytest.mark.parametrize("case", ["fits", "off_priors", "fewer_images"])
+@pytest.mark.parametrize("case", ["fits", "off_priors", "fewer_images", "fewer_images_live_off_priors"])
 def test_a_resolved_model_is_adopted_only_when_it_fits_the_priors(tmp_path: Path, case: str) -> None:
     """The check of :meth:`ResolveMixin.resolve_done`. The live model has 8 of the 10 images of
     the database copy registered (plus one registered after the copy); the re-solve registered
@@ -107,9 +107,13 @@ def test_a_resolved_model_is_adopted_only_when_it_fits_the_priors(tmp_path: Path
     if case == "off_priors":
         up = np.array([0.0, 0.0, 0.3])
         lm.prior_of = {n: c + (up if k % 2 else -up) for k, (n, c) in enumerate(lm.prior_of.items())}
-    if case == "fewer_images":
+    if case.startswith("fewer_images"):
         for i in (1, 2, 3):
             resolved.deregister_frame(resolved.image(i).frame_id)
+    if case == "fewer_images_live_off_priors":
+        # the last merge found the live model's cameras a median 0.26 m off their OptiTrack priors
+        # (session 26's broken static models): a re-solve on the priors with 7 of its 8 is better
+        lm._live_prior_err = 0.26
     model = tmp_path / "resolved"
     model.mkdir()
     resolved.write(str(model))
@@ -118,7 +122,13 @@ def test_a_resolved_model_is_adopted_only_when_it_fits_the_priors(tmp_path: Path
     names = lm.resolve_done(str(model))
     assert not lm.resolve_running
     rep = lm.merge(0, str(tmp_path / "m0"))
-    if case == "fits":
+    if case == "fewer_images_live_off_priors":
+        assert lm.rec is not old and lm.rec.num_reg_images() == 7 and lm.resolve_rejected == ""
+        assert rep.resolved_from_scratch and rep.reason == (
+            "re-solve adopted (7 registered); the live model (8 registered) was 0.26 m off its priors")
+        # the three it lost go back to registration, with the rest still pending
+        assert lm.pending == {1: 0, 2: 0, 3: 0, 11: 0, 12: 0}
+    elif case == "fits":
         assert lm.rec is not old and lm.rec.num_reg_images() == 10 and lm._generation == generation + 1
         assert sorted(names) == sorted(truth.image(i).name for i in (9, 10))
         assert lm.pending == {11: 0, 12: 0} and lm.resolve_rejected == ""
