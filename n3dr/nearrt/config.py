@@ -103,6 +103,10 @@ class SfmConfig(Section):
     match_loop_max: int = Field(12, ge=0, description="Without a position prior: at most this many loop-closure candidates.")
     verify_max_error_px: float = Field(4.0, gt=0.0, description="RANSAC threshold of two-view verification, pixels.")
     verify_min_inliers: int = Field(15, ge=5, description="Minimum verified matches for an image pair to count.")
+    verify_min_ransac_trials: int = Field(
+        20, ge=1,
+        description="Floor of the trials of each two-view RANSAC (F, E and H; COLMAP's default is 100). The trial count a 0.999 confidence needs for the pair's inlier ratio still applies above it: neighbouring frames' pairs are ~99 % inliers, so 100 trials were a fixed 9 ms per pair; 20 take 3.3 ms with the same inliers (docs/sfm.md).",
+    )
     pair_prior_max_epipolar_px: float = Field(
         8.0, ge=0.0,
         description="A verified pair of two images with accurate pose priors (position source in PRIOR_CHECK_SOURCES: optitrack) is rejected when its inliers lie a median of more than this from the priors' epipolar lines, pixels (0: off). Catches look-alike views that verify (tall, two rings: one 170-inlier pair across the rings, 20+ px off, deformed the model).",
@@ -170,6 +174,10 @@ class SfmConfig(Section):
     break_max_prior_error_m: float | Literal["auto"] = Field(
         "auto",
         description="The model counts as broken when the median camera-to-prior distance exceeds this, metres; auto: by the position sources of the images (optitrack 0.05, any other 0.5; n3dr.nearrt.config.BREAK_PRIOR_ERROR_AUTO_M).",
+    )
+    resolve_min_fraction_off_priors: float = Field(
+        0.5, gt=0.0, le=1.0,
+        description="A re-solve that fits the priors replaces a live model that is off them (median camera-to-prior distance above break_max_prior_error_m at the last merge) when it registered at least this fraction of the live model's images (otherwise: at least as many); the rest register into it again. Session 26: broken static models 0.12-0.26 m off their OptiTrack priors were kept for the whole mission because each re-solve registered 1-6 images fewer.",
     )
     camera_model: Literal["SIMPLE_PINHOLE", "PINHOLE", "SIMPLE_RADIAL", "OPENCV"] = Field(
         "PINHOLE", description="COLMAP camera model for cameras with known intrinsics."
