@@ -13,8 +13,8 @@ position priors: :meth:`ResolveMixin._broken`) does not solve it there: it asks 
    ``sfm.resolve_min_fraction_off_priors`` of them when the live model itself is off its priors
    at the last merge — and fits the position priors (median camera-to-prior distance within the
    broken-model threshold, after the best similarity); otherwise the live model is kept and the
-   next merge's reason says why. Images registered in the live model after the copy are registered again into the
-   adopted one, first thing in the next registration call.
+   next merge's reason says why. Images registered in the live model after the copy are
+   registered again into the adopted one, first thing in the next registration call.
 
 Measured before this (session 20, 2 cores): a re-solve on the merge path took 1.9–2.9 s of
 ``merge_s`` and queued the next merge behind it (up to 6.1 s), the mission loop's worst p95.
@@ -94,9 +94,9 @@ class ResolveMixin:
         """Images in the database when the last re-solve started / registered when it ended
         (a further re-solve waits for growth)."""
         self.resolve_rejected = ""
+        """Why the last re-solve was not adopted ("" when it was, or none ran)."""
         self._live_prior_err: float | None = None
         """The live model's median camera-to-prior distance at the last merge (None: not aligned)."""
-        """Why the last re-solve was not adopted ("" when it was, or none ran)."""
         self.resolve_running = False
         """A re-solve was asked for and its result is not back yet."""
         self._resolve_ids: set[int] = set()
