@@ -58,5 +58,5 @@ def test_a_lower_trial_floor_verifies_the_same_pairs(orbit_features: list[str], 
     low = _verify(orbit_features, tmp_path, SfmConfig().verify_min_ransac_trials)
     assert SfmConfig().verify_min_ransac_trials == 20
     assert len(full) == len(low) == 4 and min(full) >= 100  # all four pairs verified, with many inliers
-    assert all(abs(a - b) <= 0.1 * a for a, b in zip(full, low))
+    assert all(abs(a - b) <= 0.1 * a for a, b in zip(full, low, strict=True))
     assert abs(sum(low) - sum(full)) <= 0.03 * sum(full)
