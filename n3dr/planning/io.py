@@ -9,6 +9,7 @@ camera centre as ``center_m`` / ``center`` / ``position_m``, or a camera-to-worl
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -26,16 +27,18 @@ def load_cloud(path: str | Path) -> tuple[np.ndarray, np.ndarray | None]:
         raise InputError(f"point cloud {p} does not exist")
     if p.stat().st_size == 0:
         raise InputError(f"point cloud {p} is empty")
+    with open(p, "rb") as f:
+        head = f.read(512)
+    if head.startswith(b"ply") and re.search(rb"element vertex 0\s", head):
+        # a merge with no points yet: open3d would print "Read PLY failed" on the operator's screen
+        return np.zeros((0, 3)), None
     try:
         pc = o3d.io.read_point_cloud(str(p))
     except Exception as e:  # open3d raises RuntimeError on unknown formats
         raise InputError(f"point cloud {p} cannot be read: {e}") from None
     pts = np.asarray(pc.points, dtype=float).copy()
     if len(pts) == 0:
-        with open(p, "rb") as f:
-            head = f.read(256)
-        if not head.startswith(b"ply") or b"element vertex 0" not in head:
-            raise InputError(f"point cloud {p} has no readable points (expected a PLY with x, y, z)")
+        raise InputError(f"point cloud {p} has no readable points (expected a PLY with x, y, z)")
     normals = np.asarray(pc.normals, dtype=float).copy() if pc.has_normals() else None
     return pts, normals
 

@@ -86,6 +86,18 @@ def test_unreadable_inputs(tmp_path, capsys):
         load_cameras(cams)
 
 
+def test_a_cloud_without_points_is_empty_and_silent(tmp_path, capfd):
+    # the first merges of a mission write a points.ply with no vertices yet: an empty cloud, and
+    # no open3d warning on the operator's screen
+    ply = tmp_path / "points.ply"
+    ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 0\nproperty double x\n"
+                    b"property double y\nproperty double z\nend_header\n")
+    pts, nrm = load_cloud(ply)
+    assert pts.shape == (0, 3) and nrm is None
+    out, err = capfd.readouterr()
+    assert "PLY" not in out + err
+
+
 def test_ply_round_trip_keeps_normals(tmp_path, cylinder):
     pts, nrm = cylinder
     save_cloud(tmp_path / "a.ply", pts, nrm)
