@@ -18,6 +18,9 @@ BLAS_THREAD_ENV = ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 """BLAS pool sizes pinned by :func:`pin_blas_threads` (not ``OMP_NUM_THREADS``: torch and
 COLMAP size their own pools from it)."""
 
+ALL_THREAD_ENV = ("OMP_NUM_THREADS", *BLAS_THREAD_ENV, "NUMEXPR_NUM_THREADS")
+"""Every pool size :func:`single_thread_env` pins (the SfM pool's worker processes)."""
+
 
 def pin_blas_threads() -> bool:
     """One BLAS thread in this process and its children, unless the environment already sets one.
@@ -28,3 +31,9 @@ def pin_blas_threads() -> bool:
     for k in BLAS_THREAD_ENV:
         os.environ.setdefault(k, "1")
     return "numpy" not in sys.modules
+
+
+def single_thread_env() -> None:
+    """Every numeric library of this process on one thread (call before importing them)."""
+    for k in ALL_THREAD_ENV:
+        os.environ[k] = "1"

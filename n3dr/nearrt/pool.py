@@ -29,20 +29,13 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from n3dr.errors import N3drError
+from n3dr.threads import single_thread_env
 
 log = logging.getLogger(__name__)
-
-_THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS")
 
 
 class WorkerCrashed(N3drError):
     """A job killed its worker process more times than the pool retries."""
-
-
-def single_thread_env() -> None:
-    """Pin the numeric libraries of this process to one thread (call before importing them)."""
-    for k in _THREAD_ENV:
-        os.environ[k] = "1"
 
 
 def _exit_with_parent() -> None:

@@ -135,10 +135,14 @@ class ResolveMixin:
         if stalled:
             return (f"stalled: none of the {n_in - max(self._grew_at, self._resolved_at)} images added since the model last "
                     f"grew registered ({self._num_reg()} of {n_in})")
-        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
+        limit = self._prior_error_limit()
         if (grown_db or grown_reg) and prior_err is not None and prior_err > limit:
             return f"median camera-to-prior distance {prior_err:.2f} m > {limit:.2f} m"
         return None
+
+    def _prior_error_limit(self) -> float:
+        """The broken-model threshold (median camera-to-prior distance, m) for the images' position sources."""
+        return self.cfg.break_prior_error_for(set(self.source_of.values()))
 
     def _stalled(self, n_in: int) -> bool:
         """The stall rule of :meth:`_broken` (updates the growth marks; call once per merge)."""
@@ -190,7 +194,7 @@ class ResolveMixin:
         rec = pycolmap.Reconstruction(model_dir) if model_dir else None
         live_reg = set(self.rec.reg_image_ids()) if self.rec is not None else set()
         need = max(3, len(live_reg & self._resolve_ids))
-        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
+        limit = self._prior_error_limit()
         live_off = bool(self.prior_of) and self._live_prior_err is not None and self._live_prior_err > limit
         if live_off:  # its cameras are in the wrong places: a re-solve on its priors is better with fewer
             need = max(3, math.ceil(self.cfg.resolve_min_fraction_off_priors * need))
@@ -220,7 +224,7 @@ class ResolveMixin:
         if not self.prior_of:
             return ""
         _, err = align_to_priors(rec, self.prior_of, self.cfg.prior_std_m)
-        limit = self.cfg.break_prior_error_for(set(self.source_of.values()))
+        limit = self._prior_error_limit()
         if err is None or err <= limit:
             return ""
         return f"re-solved model {err:.2f} m off its priors > {limit:.2f} m: kept the live model"
