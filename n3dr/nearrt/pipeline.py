@@ -173,6 +173,7 @@ class SfmPipeline(RefinerMixin):
         self._last_checked: asyncio.Future[None] | None = None
         self._ingested: list[tuple[str, str, CameraSpec]] = []
         self._ingested_priors: list[tuple[float, float, float] | None] = []
+        self._ingested_uavs: list[int] = []
         self._ingested_T: list[tuple[float, ...] | None] = []
         """Camera pose priors accurate enough to check pairs with (PRIOR_CHECK_SOURCES), per ingested image."""
         self._since_merge: list[_Pending] = []
@@ -443,12 +444,14 @@ class SfmPipeline(RefinerMixin):
                 n_recent_no_prior=self.cfg.match_recent_no_prior,
                 loop_stride=self.cfg.match_loop_stride, loop_max=self.cfg.match_loop_max,
                 n_wide=self.cfg.match_wide, wide_distance_m=self.cfg.match_wide_distance_m,
+                uav=fr.uav, uavs=self._ingested_uavs,
             )
             others = tuple(self._ingested[i] for i in cands)
             prior_T = self._checkable_prior(fr)
             other_T = tuple(self._ingested_T[i] for i in cands) if prior_T is not None else ()
             self._ingested.append((fr.key, res.feature_path, spec))
             self._ingested_priors.append(fr.prior_m)
+            self._ingested_uavs.append(fr.uav)
             self._ingested_T.append(prior_T)
             paths: list[str] = []
             if others:

@@ -80,28 +80,42 @@ def select_match_candidates(
     loop_max: int,
     n_wide: int = 0,
     wide_distance_m: float = 0.35,
+    uav: int | None = None,
+    uavs: list[int] | None = None,
 ) -> list[int]:
     """Indices into ``priors`` (the images ingested so far, in order) to match a new image with.
 
-    With a position prior: the ``n_recent`` latest images plus the ``n_neighbors`` nearest
-    by position among the others, plus the ``n_wide`` others whose distance is closest to
-    ``wide_distance_m`` (no nearer than half of it): wider baselines than the nearest
-    neighbours give, which the bootstrap needs when the capture is dense (at 500 images
-    on a 1 m orbit the 6 nearest span only 9 degrees). Without: the ``n_recent_no_prior``
-    latest plus every ``loop_stride``-th older image (at most ``loop_max``, newest first)
-    for loop closure.
+    "Recent" images are the latest ones of the new image's own UAV when ``uav`` and ``uavs``
+    (the UAV of each ingested image) are given, else the latest of all: with two UAVs on
+    opposite sides of the orbit the other UAV's latest frames show the object's far side, and
+    none of those pairs verified (141 of 141 in a static 2-UAV mission, each a wasted match).
+
+    With a position prior: the ``n_neighbors`` nearest images by position (the recent ones
+    count among them), plus the ``n_recent`` latest (for noisy priors: the UAV's own previous
+    frames overlap whatever the prior says), plus the ``n_wide`` others whose distance is
+    closest to ``wide_distance_m`` (no nearer than half of it): wider baselines than the
+    nearest neighbours give, which the bootstrap needs when the capture is dense (at 500
+    images on a 1 m orbit the 6 nearest span only 9 degrees). Without: the
+    ``n_recent_no_prior`` latest plus every ``loop_stride``-th older image (at most
+    ``loop_max``, newest first) for loop closure.
     """
     n = len(priors)
     if n == 0:
         return []
+    if uav is not None and uavs is not None:
+        if len(uavs) != n:
+            raise ValueError(f"select_match_candidates: {len(uavs)} UAV ids for {n} images")
+        own = [i for i, u in enumerate(uavs) if u == uav]
+    else:
+        own = list(range(n))
     if prior_m is None:
-        recent = list(range(max(0, n - n_recent_no_prior), n))
-        older = list(range(0, max(0, n - n_recent_no_prior)))
+        recent = own[max(0, len(own) - n_recent_no_prior):]
+        skip = set(recent)
+        older = [i for i in range(n) if i not in skip]
         loop = older[::-1][::loop_stride][:loop_max]
         return sorted(set(recent) | set(loop))
-    recent = list(range(max(0, n - n_recent), n))
-    chosen = set(recent)
-    idx = [i for i, p in enumerate(priors) if p is not None and i not in chosen]
+    chosen = set(own[max(0, len(own) - n_recent):]) if n_recent > 0 else set()
+    idx = [i for i, p in enumerate(priors) if p is not None]
     if idx and (n_neighbors > 0 or n_wide > 0):
         pts = np.asarray([priors[i] for i in idx], dtype=float)
         d = np.linalg.norm(pts - np.asarray(prior_m, dtype=float), axis=1)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from n3dr.nearrt.matching import match_descriptors
 from n3dr.nearrt.triggers import MergeTrigger, select_match_candidates
@@ -93,22 +94,46 @@ def test_idle_trigger() -> None:
     assert not t.idle_due(50.0)
 
 
-def test_candidates_with_priors_are_recent_plus_nearest() -> None:
+def test_candidates_with_priors_are_nearest_plus_recent() -> None:
     priors = [(float(i), 0.0, 0.0) for i in range(20)]
-    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2,
-                                n_recent_no_prior=10, loop_stride=3, loop_max=12)
+    kw = dict(n_recent_no_prior=10, loop_stride=3, loop_max=12)
+    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2, **kw)
     assert c == [2, 3, 4, 18, 19]
     priors[3] = None  # an image without prior is never a position neighbour
-    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2,
-                                n_recent_no_prior=10, loop_stride=3, loop_max=12)
+    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2, **kw)
     assert c == [2, 4, 5, 18, 19]
+    # the recent images count among the nearest: at the end of the track they are the nearest
+    c = select_match_candidates((19.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2, **kw)
+    assert c == [17, 18, 19]
     # wide baselines: the two others nearest to 8 m away (none nearer than 4 m)
-    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2,
-                                n_recent_no_prior=10, loop_stride=3, loop_max=12, n_wide=2, wide_distance_m=8.0)
+    c = select_match_candidates((3.2, 0.0, 0.0), priors, n_neighbors=3, n_recent=2, n_wide=2, wide_distance_m=8.0, **kw)
     assert c == [2, 4, 5, 11, 12, 18, 19]
     few = [(0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (5.0, 0.0, 0.0)]  # only one far enough (>= 4 m)
-    assert select_match_candidates((0.5, 0.0, 0.0), few, n_neighbors=0, n_recent=0, n_recent_no_prior=10,
-                                   loop_stride=3, loop_max=12, n_wide=2, wide_distance_m=8.0) == [2]
+    assert select_match_candidates((0.5, 0.0, 0.0), few, n_neighbors=0, n_recent=0, n_wide=2, wide_distance_m=8.0, **kw) == [2]
+
+
+def test_recent_candidates_are_the_own_uavs() -> None:
+    """Two UAVs on opposite sides of a 1 m orbit, frames interleaved: the other UAV's latest
+    frames show the far side (none of those pairs verified in a static mission), so "recent"
+    means the new image's own UAV's latest."""
+    ang = np.radians(np.arange(10) * 8.0)
+    priors, uavs = [], []
+    for a in ang:  # UAV 0 from azimuth 0, UAV 1 from 180 degrees, alternating
+        priors += [(np.cos(a), np.sin(a), 1.0), (-np.cos(a), -np.sin(a), 1.1)]
+        uavs += [0, 1]
+    new = (np.cos(ang[-1] + 0.14), np.sin(ang[-1] + 0.14), 1.0)  # UAV 0's next frame
+    kw = dict(n_neighbors=2, n_recent=3, n_recent_no_prior=4, loop_stride=3, loop_max=2)
+    c = select_match_candidates(new, priors, uav=0, uavs=uavs, **kw)
+    assert c == [14, 16, 18]  # UAV 0's three latest (the two nearest among them)
+    assert all(uavs[i] == 0 for i in c)
+    c_all = select_match_candidates(new, priors, **kw)  # without UAV ids: the latest of all
+    assert c_all == [16, 17, 18, 19]
+    # without priors, the own UAV's latest plus loop closure over every older image
+    c = select_match_candidates(None, [None] * 20, uav=1, uavs=uavs, **kw)
+    # UAV 1's four latest (13, 15, 17, 19); older, newest first, every 3rd, at most 2: 18, 12
+    assert c == [12, 13, 15, 17, 18, 19]
+    with pytest.raises(ValueError, match="UAV ids"):
+        select_match_candidates(new, priors, uav=0, uavs=uavs[:-1], **kw)
 
 
 def test_candidates_without_priors_add_loop_closure() -> None:
