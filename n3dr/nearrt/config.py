@@ -86,8 +86,10 @@ class SfmConfig(Section):
         2.0, ge=0.0, description="Images whose grey-level standard deviation is below this are skipped as blank."
     )
     black_mean_max: float = Field(6.0, ge=0.0, description="Images whose mean grey level is below this are skipped as black.")
-    match_neighbors: int = Field(6, ge=1, description="Nearest images by UAV position matched against each new image.")
-    match_recent: int = Field(3, ge=0, description="Most recent images also matched against each new image.")
+    match_neighbors: int = Field(6, ge=1, description="Nearest images by UAV position matched against each new image (its own UAV's recent ones count among them).")
+    match_recent: int = Field(
+        3, ge=0, description="The new image's own UAV's most recent images, also matched (with noisy priors the nearest by position may miss them)."
+    )
     match_wide: int = Field(
         2, ge=0, description="With priors: images also matched whose distance is closest to match_wide_distance_m (wide baselines)."
     )
@@ -95,7 +97,7 @@ class SfmConfig(Section):
         0.35, gt=0.0, description="Target distance of the wide-baseline match candidates, metres (0.35 m = 20 deg on a 1 m orbit)."
     )
     match_recent_no_prior: int = Field(
-        10, ge=1, description="Without a position prior: most recent images matched against a new image."
+        10, ge=1, description="Without a position prior: the new image's own UAV's most recent images matched against it."
     )
     match_loop_stride: int = Field(
         3, ge=1, description="Without a position prior: every n-th older image is also matched (loop closure)."
