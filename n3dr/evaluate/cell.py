@@ -282,7 +282,7 @@ def near_rt_sfm(pool: Pool, images: list[PoolImage], matches: dict, work: Path) 
         pp = pycolmap.PosePrior()
         pp.corr_data_id = data_id
         pp.position = np.asarray(im.position_m, dtype=np.float64)
-        pp.position_covariance = np.eye(3) * cfg.prior_std_m**2
+        pp.position_covariance = np.eye(3) * cfg.prior_std_for(pool.spec.positioning) ** 2
         pp.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
         db.write_pose_prior(pp)
         with np.load(im.features) as z:

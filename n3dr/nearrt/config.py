@@ -5,6 +5,7 @@ Import-light on purpose (pydantic only): ``n3dr --help`` and every config load i
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from typing import Literal
 
 from pydantic import Field
@@ -44,6 +45,17 @@ unknown sources get :data:`ROI_MARGIN_DEFAULT_M`. Measured (bench_scan, printed,
 images): a 5 cm margin spends 361 of an image's 717 ROI features on the object, 1.5 cm 441 of the
 ~470 DoG extrema the object offers (docs/scan.md)."""
 ROI_MARGIN_DEFAULT_M = 0.05
+
+PRIOR_STD_AUTO_M: dict[str, float] = {"optitrack": 0.01}
+"""``sfm.prior_std_m = "auto"``: the standard deviation of an image's position prior per source,
+metres — the weight bundle adjustment gives it (``PosePrior.position_covariance``) and the
+inlier threshold (3 σ, at least 2 cm) of the Sim3 alignment to the priors. Motion capture is good
+to millimetres; 1 cm covers the capture-time interpolation at 0.3 m/s and the camera mount. At
+Loco's 0.1 m, OptiTrack priors could not hold a live model whose early images registered in one
+burst: 6–8 cm off its priors in a static printed mission, kept there by bundle adjustment, where
+1 cm keeps the same replay within 3.5 mm (docs/sfm.md). Loco and unknown sources get
+:data:`PRIOR_STD_DEFAULT_M`."""
+PRIOR_STD_DEFAULT_M = 0.1
 
 BREAK_PRIOR_ERROR_AUTO_M: dict[str, float] = {"optitrack": 0.05}
 """``sfm.break_max_prior_error_m = "auto"``: per position source, the median camera-to-prior
@@ -164,7 +176,10 @@ class SfmConfig(Section):
     max_pending_frames: int = Field(512, ge=8, description="Bound of frames in flight in the pipeline (submit waits when full).")
     job_retries: int = Field(2, ge=0, description="Times a job is resubmitted after its worker process died.")
     use_pose_priors: bool = Field(True, description="Use UAV positions as pose priors (metric, world-frame model).")
-    prior_std_m: float = Field(0.1, gt=0.0, description="Standard deviation of the position priors, metres.")
+    prior_std_m: float | Literal["auto"] = Field(
+        "auto",
+        description="Standard deviation of the position priors, metres (bundle adjustment's weight, the alignment's inlier threshold); auto: per position source, 0.01 m for optitrack, 0.1 m for loco and unknown sources.",
+    )
     break_min_registered_ratio: float = Field(
         0.34, ge=0.0, le=1.0,
         description="The model counts as broken when fewer of the ingested images are registered (two UAVs starting apart register ~half early on).",
@@ -218,6 +233,17 @@ class SfmConfig(Section):
         if self.roi_margin_m != "auto":
             return float(self.roi_margin_m)
         return ROI_MARGIN_AUTO_M.get(source or "", ROI_MARGIN_DEFAULT_M)
+
+    def prior_std_for(self, source: str | None) -> float:
+        """The standard deviation, metres, of a position prior that came from ``source``."""
+        if self.prior_std_m != "auto":
+            return float(self.prior_std_m)
+        return PRIOR_STD_AUTO_M.get(source or "", PRIOR_STD_DEFAULT_M)
+
+    def prior_std_for_sources(self, sources: Iterable[str | None]) -> float:
+        """The loosest prior standard deviation, metres, of images whose priors came from ``sources``."""
+        found = {self.prior_std_for(s) for s in sources}
+        return max(found) if found else self.prior_std_for(None)
 
     def break_prior_error_for(self, sources: set[str | None]) -> float:
         """The broken-model threshold, metres, for a model whose priors came from ``sources`` (the loosest wins)."""

@@ -167,7 +167,7 @@ class LiveModel(BootstrapMixin, ResolveMixin):
                 pp = pycolmap.PosePrior()
                 pp.corr_data_id = data_id
                 pp.position = np.asarray(item.prior_m, dtype=np.float64)
-                pp.position_covariance = np.eye(3) * self.cfg.prior_std_m**2
+                pp.position_covariance = np.eye(3) * self.cfg.prior_std_for(item.prior_source) ** 2
                 pp.coordinate_system = pycolmap.PosePriorCoordinateSystem.CARTESIAN
                 self.db.write_pose_prior(pp)
             self.id_of[item.key] = iid
@@ -371,7 +371,7 @@ class LiveModel(BootstrapMixin, ResolveMixin):
         """Sim3-align the live model to the UAV position priors; returns (frame, median error m)."""
         if self.rec is None:
             return "none", None
-        sim, err = align_to_priors(self.rec, self.prior_of, self.cfg.prior_std_m)
+        sim, err = align_to_priors(self.rec, self.prior_of, self.cfg.prior_std_for_sources(self.source_of.values()))
         if sim is None:
             return "none", None
         self._sims_since_snapshot.append(sim)

@@ -185,3 +185,34 @@ def test_broken_model_threshold_follows_the_position_sources() -> None:
     assert cfg.break_prior_error_for({"optitrack", "loco"}) == pytest.approx(0.5)
     assert cfg.break_prior_error_for({None}) == pytest.approx(0.5) and cfg.break_prior_error_for(set()) == pytest.approx(0.5)
     assert SfmConfig(break_max_prior_error_m=0.2).break_prior_error_for({"optitrack"}) == pytest.approx(0.2)
+
+
+def test_prior_weight_follows_the_position_source(tmp_path: Path) -> None:
+    """Bundle adjustment weighs an OptiTrack prior at 1 cm and a Loco one at 0.1 m
+    (``sfm.prior_std_m = "auto"``): at Loco's weight for every source, a static printed mission's
+    OptiTrack priors let its live model drift 6-8 cm off them (docs/sfm.md)."""
+    cfg = SfmConfig()
+    assert cfg.prior_std_m == "auto"
+    assert cfg.prior_std_for("optitrack") == pytest.approx(0.01)
+    assert cfg.prior_std_for("loco") == pytest.approx(0.1) and cfg.prior_std_for(None) == pytest.approx(0.1)
+    assert cfg.prior_std_for_sources(["optitrack", "optitrack"]) == pytest.approx(0.01)
+    assert cfg.prior_std_for_sources(["optitrack", "loco"]) == pytest.approx(0.1)  # the loosest wins
+    assert cfg.prior_std_for_sources([]) == pytest.approx(0.1)
+    assert SfmConfig(prior_std_m=0.05).prior_std_for("optitrack") == pytest.approx(0.05)
+    with pytest.raises(ValueError):
+        SfmConfig(prior_std_m="tight")
+    # the database's pose priors carry each image's own covariance
+    from n3dr.nearrt import live
+    from n3dr.nearrt.jobs import CameraSpec, ImageItem
+
+    rng = np.random.default_rng(0)
+    lm = live.LiveModel(tmp_path / "work", tmp_path, cfg)
+    spec = CameraSpec("PINHOLE", 324, 244, (183.0, 183.0, 162.0, 122.0), True)
+    for i, src in enumerate(("optitrack", "loco", None)):
+        path = tmp_path / f"f{i}.npz"
+        kp = np.column_stack([rng.uniform(0, 300, (50, 2)), np.ones(50), np.zeros(50)]).astype(np.float32)
+        np.savez(path, keypoints=kp, descriptors=rng.integers(0, 255, (50, 128), dtype=np.uint8), size=np.array([324, 244]))
+        lm.add_image(ImageItem(f"im{i}.png", 0, str(path), spec, (float(i), 0.0, 1.0), src))
+    var = {round(float(pp.position[0])): float(np.asarray(pp.position_covariance)[0, 0]) for pp in lm.db.read_all_pose_priors()}
+    lm.close()
+    assert var == pytest.approx({0: 0.01**2, 1: 0.1**2, 2: 0.1**2})
