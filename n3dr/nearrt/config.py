@@ -5,7 +5,6 @@ Import-light on purpose (pydantic only): ``n3dr --help`` and every config load i
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from typing import Literal
 
 from pydantic import Field
@@ -48,8 +47,8 @@ ROI_MARGIN_DEFAULT_M = 0.05
 
 PRIOR_STD_AUTO_M: dict[str, float] = {"optitrack": 0.01}
 """``sfm.prior_std_m = "auto"``: the standard deviation of an image's position prior per source,
-metres — the weight bundle adjustment gives it (``PosePrior.position_covariance``) and the
-inlier threshold (3 σ, at least 2 cm) of the Sim3 alignment to the priors. Motion capture is good
+metres — the weight bundle adjustment gives it (``PosePrior.position_covariance``; the Sim3
+alignment's threshold stays generic, :meth:`SfmConfig.alignment_std_m`). Motion capture is good
 to millimetres; 1 cm covers the capture-time interpolation at 0.3 m/s and the camera mount. At
 Loco's 0.1 m, OptiTrack priors could not hold a live model whose early images registered in one
 burst: 6–8 cm off its priors in a static printed mission, kept there by bundle adjustment, where
@@ -178,7 +177,7 @@ class SfmConfig(Section):
     use_pose_priors: bool = Field(True, description="Use UAV positions as pose priors (metric, world-frame model).")
     prior_std_m: float | Literal["auto"] = Field(
         "auto",
-        description="Standard deviation of the position priors, metres (bundle adjustment's weight, the alignment's inlier threshold); auto: per position source, 0.01 m for optitrack, 0.1 m for loco and unknown sources.",
+        description="Standard deviation of the position priors, metres (bundle adjustment's weight; 3x it is the alignment's inlier threshold); auto: the weight per position source, 0.01 m for optitrack, 0.1 m for loco and unknown sources, and 0.1 m for the alignment.",
     )
     break_min_registered_ratio: float = Field(
         0.34, ge=0.0, le=1.0,
@@ -240,10 +239,15 @@ class SfmConfig(Section):
             return float(self.prior_std_m)
         return PRIOR_STD_AUTO_M.get(source or "", PRIOR_STD_DEFAULT_M)
 
-    def prior_std_for_sources(self, sources: Iterable[str | None]) -> float:
-        """The loosest prior standard deviation, metres, of images whose priors came from ``sources``."""
-        found = {self.prior_std_for(s) for s in sources}
-        return max(found) if found else self.prior_std_for(None)
+    def alignment_std_m(self) -> float:
+        """The prior standard deviation, metres, that sets the Sim3 alignment's inlier threshold (3 σ).
+
+        The generic :data:`PRIOR_STD_DEFAULT_M` under ``auto`` whatever the sources: with
+        OptiTrack's 1 cm (a 3 cm threshold) the live model of bench_scan's two-ring ``tall``
+        capture came out 0.15 m off its priors when the rings' tracks closed (174 → 199
+        images) and was re-solved from scratch (8.5 minutes), where 0.3 m kept it within 1 mm.
+        """
+        return float(self.prior_std_m) if self.prior_std_m != "auto" else PRIOR_STD_DEFAULT_M
 
     def break_prior_error_for(self, sources: set[str | None]) -> float:
         """The broken-model threshold, metres, for a model whose priors came from ``sources`` (the loosest wins)."""

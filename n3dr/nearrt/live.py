@@ -371,7 +371,7 @@ class LiveModel(BootstrapMixin, ResolveMixin):
         """Sim3-align the live model to the UAV position priors; returns (frame, median error m)."""
         if self.rec is None:
             return "none", None
-        sim, err = align_to_priors(self.rec, self.prior_of, self.cfg.prior_std_for_sources(self.source_of.values()))
+        sim, err = align_to_priors(self.rec, self.prior_of, self.cfg.alignment_std_m())
         if sim is None:
             return "none", None
         self._sims_since_snapshot.append(sim)

@@ -223,7 +223,7 @@ class ResolveMixin:
         """Why a re-solved ``rec`` is off its position priors (Sim3-aligned in place), or ""."""
         if not self.prior_of:
             return ""
-        _, err = align_to_priors(rec, self.prior_of, self.cfg.prior_std_for_sources(self.source_of.values()))
+        _, err = align_to_priors(rec, self.prior_of, self.cfg.alignment_std_m())
         limit = self._prior_error_limit()
         if err is None or err <= limit:
             return ""

@@ -195,10 +195,9 @@ def test_prior_weight_follows_the_position_source(tmp_path: Path) -> None:
     assert cfg.prior_std_m == "auto"
     assert cfg.prior_std_for("optitrack") == pytest.approx(0.01)
     assert cfg.prior_std_for("loco") == pytest.approx(0.1) and cfg.prior_std_for(None) == pytest.approx(0.1)
-    assert cfg.prior_std_for_sources(["optitrack", "optitrack"]) == pytest.approx(0.01)
-    assert cfg.prior_std_for_sources(["optitrack", "loco"]) == pytest.approx(0.1)  # the loosest wins
-    assert cfg.prior_std_for_sources([]) == pytest.approx(0.1)
+    assert cfg.alignment_std_m() == pytest.approx(0.1)  # the alignment's threshold stays generic
     assert SfmConfig(prior_std_m=0.05).prior_std_for("optitrack") == pytest.approx(0.05)
+    assert SfmConfig(prior_std_m=0.05).alignment_std_m() == pytest.approx(0.05)
     with pytest.raises(ValueError):
         SfmConfig(prior_std_m="tight")
     # the database's pose priors carry each image's own covariance
