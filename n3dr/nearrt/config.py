@@ -51,9 +51,9 @@ metres — the weight bundle adjustment gives it (``PosePrior.position_covarianc
 alignment's threshold stays generic, :meth:`SfmConfig.alignment_std_m`). Motion capture is good
 to millimetres; 1 cm covers the capture-time interpolation at 0.3 m/s and the camera mount. At
 Loco's 0.1 m, OptiTrack priors could not hold a live model whose early images registered in one
-burst: 6–8 cm off its priors in a static printed mission, kept there by bundle adjustment, where
-1 cm keeps the same replay within 3.5 mm (docs/sfm.md). Loco and unknown sources get
-:data:`PRIOR_STD_DEFAULT_M`."""
+burst: 4–8 cm off its priors in a static printed mission, kept there by bundle adjustment, where
+1 cm brings the same replay back to 1.5 mm within one merge (docs/sfm.md). Loco and unknown
+sources get :data:`PRIOR_STD_DEFAULT_M`."""
 PRIOR_STD_DEFAULT_M = 0.1
 
 BREAK_PRIOR_ERROR_AUTO_M: dict[str, float] = {"optitrack": 0.05}
