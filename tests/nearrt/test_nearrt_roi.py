@@ -190,7 +190,7 @@ def test_broken_model_threshold_follows_the_position_sources() -> None:
 def test_prior_weight_follows_the_position_source(tmp_path: Path) -> None:
     """Bundle adjustment weighs an OptiTrack prior at 1 cm and a Loco one at 0.1 m
     (``sfm.prior_std_m = "auto"``): at Loco's weight for every source, a static printed mission's
-    OptiTrack priors let its live model drift 6-8 cm off them (docs/sfm.md)."""
+    OptiTrack priors let its live model drift 4-8 cm off them (docs/sfm.md)."""
     cfg = SfmConfig()
     assert cfg.prior_std_m == "auto"
     assert cfg.prior_std_for("optitrack") == pytest.approx(0.01)
