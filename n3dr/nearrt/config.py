@@ -45,6 +45,17 @@ images): a 5 cm margin spends 361 of an image's 717 ROI features on the object, 
 ~470 DoG extrema the object offers (docs/scan.md)."""
 ROI_MARGIN_DEFAULT_M = 0.05
 
+PRIOR_STD_AUTO_M: dict[str, float] = {"optitrack": 0.01}
+"""``sfm.prior_std_m = "auto"``: the standard deviation of an image's position prior per source,
+metres — the weight bundle adjustment gives it (``PosePrior.position_covariance``; the Sim3
+alignment's threshold stays generic, :meth:`SfmConfig.alignment_std_m`). Motion capture is good
+to millimetres; 1 cm covers the capture-time interpolation at 0.3 m/s and the camera mount. At
+Loco's 0.1 m, OptiTrack priors could not hold a live model whose early images registered in one
+burst: 4–8 cm off its priors in a static printed mission, kept there by bundle adjustment, where
+1 cm brings the same replay back to 1.5 mm within one merge (docs/sfm.md). Loco and unknown
+sources get :data:`PRIOR_STD_DEFAULT_M`."""
+PRIOR_STD_DEFAULT_M = 0.1
+
 BREAK_PRIOR_ERROR_AUTO_M: dict[str, float] = {"optitrack": 0.05}
 """``sfm.break_max_prior_error_m = "auto"``: per position source, the median camera-to-prior
 distance beyond which the live model counts as broken. A sound model sits within ~1 mm of
@@ -86,8 +97,10 @@ class SfmConfig(Section):
         2.0, ge=0.0, description="Images whose grey-level standard deviation is below this are skipped as blank."
     )
     black_mean_max: float = Field(6.0, ge=0.0, description="Images whose mean grey level is below this are skipped as black.")
-    match_neighbors: int = Field(6, ge=1, description="Nearest images by UAV position matched against each new image.")
-    match_recent: int = Field(3, ge=0, description="Most recent images also matched against each new image.")
+    match_neighbors: int = Field(6, ge=1, description="Nearest images by UAV position matched against each new image (its own UAV's recent ones count among them).")
+    match_recent: int = Field(
+        3, ge=0, description="The new image's own UAV's most recent images, also matched (with noisy priors the nearest by position may miss them)."
+    )
     match_wide: int = Field(
         2, ge=0, description="With priors: images also matched whose distance is closest to match_wide_distance_m (wide baselines)."
     )
@@ -95,7 +108,7 @@ class SfmConfig(Section):
         0.35, gt=0.0, description="Target distance of the wide-baseline match candidates, metres (0.35 m = 20 deg on a 1 m orbit)."
     )
     match_recent_no_prior: int = Field(
-        10, ge=1, description="Without a position prior: most recent images matched against a new image."
+        10, ge=1, description="Without a position prior: the new image's own UAV's most recent images matched against it."
     )
     match_loop_stride: int = Field(
         3, ge=1, description="Without a position prior: every n-th older image is also matched (loop closure)."
@@ -162,7 +175,10 @@ class SfmConfig(Section):
     max_pending_frames: int = Field(512, ge=8, description="Bound of frames in flight in the pipeline (submit waits when full).")
     job_retries: int = Field(2, ge=0, description="Times a job is resubmitted after its worker process died.")
     use_pose_priors: bool = Field(True, description="Use UAV positions as pose priors (metric, world-frame model).")
-    prior_std_m: float = Field(0.1, gt=0.0, description="Standard deviation of the position priors, metres.")
+    prior_std_m: float | Literal["auto"] = Field(
+        "auto",
+        description="Standard deviation of the position priors, metres (bundle adjustment's weight; 3x it is the alignment's inlier threshold); auto: the weight per position source, 0.01 m for optitrack, 0.1 m for loco and unknown sources, and 0.1 m for the alignment.",
+    )
     break_min_registered_ratio: float = Field(
         0.34, ge=0.0, le=1.0,
         description="The model counts as broken when fewer of the ingested images are registered (two UAVs starting apart register ~half early on).",
@@ -216,6 +232,22 @@ class SfmConfig(Section):
         if self.roi_margin_m != "auto":
             return float(self.roi_margin_m)
         return ROI_MARGIN_AUTO_M.get(source or "", ROI_MARGIN_DEFAULT_M)
+
+    def prior_std_for(self, source: str | None) -> float:
+        """The standard deviation, metres, of a position prior that came from ``source``."""
+        if self.prior_std_m != "auto":
+            return float(self.prior_std_m)
+        return PRIOR_STD_AUTO_M.get(source or "", PRIOR_STD_DEFAULT_M)
+
+    def alignment_std_m(self) -> float:
+        """The prior standard deviation, metres, that sets the Sim3 alignment's inlier threshold (3 σ).
+
+        The generic :data:`PRIOR_STD_DEFAULT_M` under ``auto`` whatever the sources: with
+        OptiTrack's 1 cm (a 3 cm threshold) the live model of bench_scan's two-ring ``tall``
+        capture came out 0.15 m off its priors when the rings' tracks closed (174 → 199
+        images) and was re-solved from scratch (8.5 minutes), where 0.3 m kept it within 1 mm.
+        """
+        return float(self.prior_std_m) if self.prior_std_m != "auto" else PRIOR_STD_DEFAULT_M
 
     def break_prior_error_for(self, sources: set[str | None]) -> float:
         """The broken-model threshold, metres, for a model whose priors came from ``sources`` (the loosest wins)."""
