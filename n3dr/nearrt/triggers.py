@@ -114,7 +114,7 @@ def select_match_candidates(
         older = [i for i in range(n) if i not in skip]
         loop = older[::-1][::loop_stride][:loop_max]
         return sorted(set(recent) | set(loop))
-    chosen = set(own[max(0, len(own) - n_recent):]) if n_recent > 0 else set()
+    chosen = set(own[max(0, len(own) - n_recent):])
     idx = [i for i, p in enumerate(priors) if p is not None]
     if idx and (n_neighbors > 0 or n_wide > 0):
         pts = np.asarray([priors[i] for i in idx], dtype=float)
