@@ -362,6 +362,7 @@ class MissionDaemon(ClosedLoop, UavTasks):
             "registered": self.merges[-1]["num_reg"] if self.merges else 0,
             "decisions": len(self.decisions),
             "plans_kept": self.plans_kept,
+            "given_up": [g.to_record() for g in self.manager.stall.given_up.values()] if self.manager is not None else [],
             "loop_latency_p50_s": pct(0.5),
             "loop_latency_p95_s": pct(0.95),
             "mocap": None if self.mocap is None else [{"body": b.name, "forwarded": b.forwarded} for b in self.mocap.bodies],

@@ -34,6 +34,7 @@ def sfm_line(d: Any) -> str:
     else:
         cov = "coverage: " + " ".join(
             f"{r.score:.2f}" + (f"/{r.tau:.0f}" if r.tau is not None else "") + (f" {r.seen:.0%}" if r.seen is not None else "")
+            + (" given up" if r.given_up else "")
             for r in dec.regions
         ) + (" covered" if dec.terminate else "")
     return f"{sfm} | {cov}"
@@ -144,9 +145,11 @@ def coverage_bars(d: Any, width: int = 24) -> list[str]:
         frac = min(1.0, r.score / thr) if thr else 0.0
         n = int(round(frac * width))
         out.append(f"R{r.index} [{'█' * n}{'·' * (width - n)}] {r.score:.2f}" + (f" / τ {thr:.0f}" if r.tau is not None else f" / {thr:.2f}")
-                   + (f", seen {r.seen:.0%}" if r.seen is not None else ""))
+                   + (f", seen {r.seen:.0%}" if r.seen is not None else "") + (", given up (stall rule)" if r.given_up else ""))
     if dec.terminate:
-        out.append("covered: every region reached its threshold")
+        gone = [r.index for r in dec.regions if r.given_up]
+        out.append("covered: every region reached its threshold" if not gone else
+                   f"covered: every region reached its threshold or was given up ({', '.join(f'R{k}' for k in gone)})")
     return out
 
 

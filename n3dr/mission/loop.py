@@ -109,6 +109,9 @@ class ClosedLoop:
                 self.session.journal_event("planning_error", iteration=inp.iteration, error=e.one_line())
                 continue
             lat = time.monotonic() - t_last_in
+            for g in self.manager.newly_given_up:  # the stall rule (n3dr/planning/stall.py)
+                self.session.journal_event("cell_given_up", **g.to_record())
+                self.event(f"stall rule: {g.describe()}")
             self.loop_latencies_s.append(lat)
             self.last_decision = d
             rec = {"iteration": d.iteration, "terminate": d.terminate, "policy": d.policy,
@@ -130,7 +133,9 @@ class ClosedLoop:
             else:
                 self.covered_cells = frozenset((r.index, 0) for r in d.regions if r.tau is not None and (r.covered or r.photographed))
             if d.terminate:
-                self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}")
+                gone = sorted(self.manager.stall.cells())
+                self.finish("covered", f"every region covered (S_k ≥ τ_k and its hull seen) at merge {d.iteration}"
+                            + (f"; given up by the stall rule: {', '.join(f'region {k} ring {j}' for k, j in gone)}" if gone else ""))
                 continue
             reg = self.merges[-1]["num_reg"] if self.merges else 0
             for plan in d.plans:

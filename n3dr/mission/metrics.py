@@ -206,8 +206,10 @@ def mission_report(session: Path) -> dict[str, Any]:
     parts = loop_parts(session)
     out["loop_parts_p95_s"] = parts["p95"]
     out["loop_worst"] = parts["worst"]
-    out["merge_triggers"] = dict(Counter(e["trigger"] for e in read_jsonl(Path(session) / "journal.jsonl").records
-                                         if e["event"] == "sfm_update"))
+    journal = read_jsonl(Path(session) / "journal.jsonl").records
+    out["merge_triggers"] = dict(Counter(e["trigger"] for e in journal if e["event"] == "sfm_update"))
+    out["given_up"] = [{k: e[k] for k in ("region", "ring", "decisions", "flown_s", "iteration", "ratio", "seen", "arc") if k in e}
+                       for e in journal if e["event"] == "cell_given_up"]  # the stall rule (n3dr/planning/stall.py)
     g = geometric_coverage(session)
     out["geometric_coverage"] = g["coverage"]
     out["completeness_1cm"] = completeness(session)

@@ -6,7 +6,10 @@ planned on — only the latest cloud matters), and awaits decisions
 (:meth:`CoverageManager.next_decision`). Planning runs in a worker thread
 (``asyncio.to_thread``; numpy and open3d release the GIL) under a timeout, so the event loop
 never blocks. Each decision is handed to ``record`` (e.g. ``Session.append_coverage``) before
-it is published. The static policy's lap counter is kept here.
+it is published. The static policy's lap counter and the stall rule's streaks
+(:class:`~n3dr.planning.stall.StallTracker`) are kept here: a decision that gives a cell up is
+made again at once with that cell counted as covered, so the plan it publishes already sends
+the UAV elsewhere (or ends the mission).
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -21,6 +25,7 @@ from n3dr.planning.assignment import UavState
 from n3dr.planning.coverage import CoverageInput
 from n3dr.planning.errors import PlanningError
 from n3dr.planning.policies import CoverageDecision, PlannerSettings, decide
+from n3dr.planning.stall import GivenUp, StallTracker
 
 CAMERA_FILES = ("cameras.json", "images.json", "registered.json")
 
@@ -46,6 +51,7 @@ class CoverageManager:
         policy: str | None = None,
         record: Callable[[dict], None] | None = None,
         timeout_s: float = 30.0,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.settings = settings
         self.policy = policy or settings.policy
@@ -56,6 +62,11 @@ class CoverageManager:
         self._decisions: asyncio.Queue[CoverageDecision] = asyncio.Queue(maxsize=1)
         self.static_steps_done = 0
         self.last: CoverageDecision | None = None
+        self._clock = clock
+        self.stall = StallTracker(settings.geom, min_decisions=0 if self.policy == "static" else settings.stall_decisions,
+                                  min_s=settings.stall_s)
+        self.newly_given_up: list[GivenUp] = []
+        """The cells the last decision gave up (the daemon journals them)."""
 
     def update_uav(self, state: UavState) -> None:
         """Latest known pose of a UAV (cheap; call from telemetry)."""
@@ -80,11 +91,19 @@ class CoverageManager:
         if not self._states:
             raise PlanningError("the coverage manager has no UAV state yet", hint="call update_uav() for every flying UAV first")
         states = list(self._states.values())
+        positions = {st.uav: st.position_m for st in states}
+
+        def plan() -> tuple[CoverageDecision, list[GivenUp]]:
+            d = decide(inp, states, self.settings, policy=self.policy, static_steps_done=self.static_steps_done,
+                       given_up=self.stall.cells())
+            new = self.stall.observe(d, positions, self._clock())
+            if new:  # counted as covered from now on: plan again so this decision already acts on it
+                d = decide(inp, states, self.settings, policy=self.policy, static_steps_done=self.static_steps_done,
+                           given_up=self.stall.cells())
+            return d, new
+
         try:
-            decision = await asyncio.wait_for(
-                asyncio.to_thread(decide, inp, states, self.settings, policy=self.policy, static_steps_done=self.static_steps_done),
-                timeout=self._timeout_s,
-            )
+            decision, self.newly_given_up = await asyncio.wait_for(asyncio.to_thread(plan), timeout=self._timeout_s)
         except (TimeoutError, asyncio.TimeoutError):
             raise PlanningError(f"planning took longer than {self._timeout_s} s") from None
         gone = sorted({p.uav for p in decision.plans} - set(self._states))

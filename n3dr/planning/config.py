@@ -60,6 +60,11 @@ class PlanningConfig(Section):
         description="View rule with two or more UAVs: the same for each UAV altitude's (ring's) own captures, so every region is seen from every altitude; the UAV of the ring with the hole is sent there; 0 turns it off.",
     )
     view_min_spread_deg: float = Field(10.0, ge=0.0, le=90.0, description="View rule: smallest spread of a seen sample's viewing rays (a well-conditioned triangulation; the evaluation's geometric coverage asks 5).")
+    stall_decisions: int = Field(
+        8, ge=0, le=1000,
+        description="Stall rule (algorithm1, gain): a (region, ring) cell a UAV was sent to and flew in this many decisions, and for stall_s seconds, without any of its scores rising is given up: counted as covered, journaled (planning/stall.py); 0 turns it off.",
+    )
+    stall_s: float = Field(20.0, ge=0.0, le=3600.0, description="Stall rule: seconds a cell must be flown without progress (besides stall_decisions decisions) before it is given up.")
     min_separation_m: float = Field(0.5, gt=0.0, description="Minimum 3D distance between two UAVs, checked along their sampled paths.")
     max_speed_mps: float = Field(0.3, gt=0.0, le=2.0, description="Speed limit used to time waypoints.")
     max_yaw_rate_radps: float = Field(0.8, gt=0.0, le=10.0, description="Yaw-rate limit used to time waypoints.")

@@ -110,6 +110,11 @@ class PlannerSettings:
     region's arc, degrees (0: no arc rule; :func:`~n3dr.planning.view_coverage.arc_coverage`)."""
     view_max_ring_gap_deg: float = 0.0
     """The same for each ring's (UAV altitude's) own captures, with two or more UAVs (0: off)."""
+    stall_decisions: int = 0
+    """The stall rule (:mod:`~n3dr.planning.stall`): decisions a cell must be flown without progress
+    before it is given up (0: off)."""
+    stall_s: float = 20.0
+    """... and seconds."""
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
@@ -182,6 +187,8 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         view_min_spread_deg=p.view_min_spread_deg,
         view_max_gap_deg=p.view_max_gap_deg,
         view_max_ring_gap_deg=p.view_max_ring_gap_deg,
+        stall_decisions=p.stall_decisions,
+        stall_s=p.stall_s,
     )
 
 
@@ -205,6 +212,9 @@ class RegionScore:
     arc: float | None = None
     """a_k, the fraction of the region's arc within half ``view_max_gap_deg`` of a capture azimuth
     (None: the view rule or the arc rule off)."""
+    given_up: bool = False
+    """Given up by the stall rule (:mod:`~n3dr.planning.stall`; with rings: one of its cells): counted
+    as covered without its scores saying so."""
 
 
 @dataclass(frozen=True)
@@ -267,6 +277,7 @@ class CoverageDecision:
             taus=None if self.policy == "gain" else [int(r.tau) for r in self.regions if r.tau is not None],
             seen=None if all(r.seen is None for r in self.regions) else [None if r.seen is None else round(r.seen, 4) for r in self.regions],
             covered=[bool(r.covered) for r in self.regions],
+            given_up=[bool(r.given_up) for r in self.regions],
             photographed=[bool(r.photographed) for r in self.regions],
             arc=None if all(r.arc is None for r in self.regions) else [None if r.arc is None else round(r.arc, 4) for r in self.regions],
             counts=dict(self.counts),
@@ -275,7 +286,7 @@ class CoverageDecision:
         if self.n_rings > 1:
             rec["cells"] = [{"ring": c.ring, "region": c.region, "seen": None if c.seen is None else round(c.seen, 4),
                              "arc": None if c.arc is None else round(c.arc, 4), "covered": c.covered,
-                             "photographed": c.photographed} for c in self.cells]
+                             "photographed": c.photographed, "given_up": c.given_up} for c in self.cells]
         return rec
 
 
@@ -416,6 +427,7 @@ def decide(
     *,
     policy: str | None = None,
     static_steps_done: int = 0,
+    given_up: frozenset[tuple[int, int]] = frozenset(),
 ) -> CoverageDecision:
     """One coverage update → :class:`CoverageDecision`. Pure and deterministic.
 
@@ -425,10 +437,15 @@ def decide(
         settings: resolved config.
         policy: overrides ``settings.policy``.
         static_steps_done: decisions already taken by the static policy (its lap counter).
+        given_up: (region, ring) cells the stall rule gave up (:mod:`~n3dr.planning.stall`; ring 0
+            with one ring and for the gain policy): algorithm1 and gain count them as covered and
+            send no UAV there; the static policy ignores them.
     """
     policy = policy or settings.policy
     if policy not in POLICIES:
         raise PlanningError(f"unknown policy {policy!r}", hint=f"one of {', '.join(POLICIES)}")
+    if policy == "static":
+        given_up = frozenset()  # the fixed orbit flies its laps whatever the scores
     g = settings.geom
     if not states:
         raise PlanningError("no UAV states given")
@@ -460,8 +477,9 @@ def decide(
             prep, g, good, n_bins=settings.gain_direction_bins, min_points_per_bin=settings.gain_min_points_per_bin, max_incidence_deg=settings.max_incidence_deg
         )
         scores = cov.fraction
-        terminate = bool(scores.min() >= settings.gain_terminate_fraction)
-        covered = scores >= settings.gain_terminate_fraction
+        gone = np.array([(k, 0) in given_up for k in range(g.regions)])
+        covered = (scores >= settings.gain_terminate_fraction) | gone
+        terminate = bool(covered.all())
         seen, photographed, arc = None, np.zeros(g.regions, bool), None
     elif g.n_rings > 1:  # the arc rule per (ring, region) cell
         scores = points.astype(float)
@@ -471,9 +489,10 @@ def decide(
         seen = None if view is None else view.fraction
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
         lowest, fills = (None, None) if cams is None else lowest_altitude(g, [st.uav for st in states], cams)
+        gone = np.array([[(k, j) in given_up for k in range(g.regions)] for j in range(g.n_rings)])
         cells = ring_cells(g, len(states), ratio_s, seen, cams, cam_rings, c,
                            view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg,
-                           lowest=lowest, fills_lowest=fills)
+                           lowest=lowest, fills_lowest=fills, given_up=gone)
         covered, photographed = cells.covered.all(axis=0), cells.photographed.all(axis=0)
         arc = None if cells.arc is None else cells.arc.min(axis=0)
         terminate = bool(covered.all())
@@ -492,7 +511,8 @@ def decide(
         if arc is not None:
             ratio_u = np.minimum(ratio_u, np.minimum(_hole(pooled_arc)[None, :], _hole(ring_arc)))
             ratio = np.minimum(ratio, _hole(arc))
-        covered = ratio >= 1.0
+        gone = np.array([(k, 0) in given_up for k in range(g.regions)])
+        covered = (ratio >= 1.0) | gone
         photographed = np.zeros(g.regions, bool) if seen is None else seen >= settings.view_min_fraction
         if arc is not None:
             photographed &= arc >= 1.0 - 1e-9
@@ -515,7 +535,8 @@ def decide(
             candidates: list = (ranked_cells(np.round(need, 9), states, g) if cells is not None
                                 else ranked_tuples(np.round(need, 9), states, g))
         else:
-            candidates = _gain_candidates(cov.observable, cov.deficit, states, g, settings.gain_travel_offset_m)
+            observable = np.where(gone[:, None], False, cov.observable)  # given-up regions promise no gain
+            candidates = _gain_candidates(observable, cov.deficit, states, g, settings.gain_travel_offset_m)
             if g.n_rings > 1:  # gain has no rings of its own: each region on its least flown ring
                 cams = _view_cameras(inp)
                 cam_rings = None if cams is None else capture_rings(cams, g, _view_uavs(inp, len(cams)))
@@ -526,7 +547,8 @@ def decide(
     is_gain = policy == "gain"
     regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k], None if is_gain else float(taus[k]),
                                 None if seen is None else float(seen[k]), bool(covered[k]), bool(photographed[k]),
-                                None if arc is None else float(arc[k]))
+                                None if arc is None else float(arc[k]),
+                                bool(gone[k] if gone.ndim == 1 else gone[:, k].any()))
                     for k in range(g.regions))
     return CoverageDecision(
         policy=policy,

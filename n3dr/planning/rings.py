@@ -70,6 +70,8 @@ class CellScore:
     arc: float | None
     covered: bool
     photographed: bool
+    given_up: bool = False
+    """Given up by the stall rule (:mod:`~n3dr.planning.stall`): ``covered`` without its scores saying so."""
 
 
 @dataclass(frozen=True)
@@ -89,19 +91,22 @@ class RingCells:
     photographed: np.ndarray
     need: np.ndarray
     holds: np.ndarray | None
+    given_up: np.ndarray | None = None
+    """(J, R) bool: cells the stall rule gave up (counted in ``covered``), or None."""
 
     def scores(self) -> tuple[CellScore, ...]:
         j_n, r_n = self.covered.shape
         return tuple(CellScore(j, k, None if self.seen is None else float(self.seen[j, k]),
                                None if self.arc is None else float(self.arc[j, k]),
-                               bool(self.covered[j, k]), bool(self.photographed[j, k]))
+                               bool(self.covered[j, k]), bool(self.photographed[j, k]),
+                               bool(self.given_up is not None and self.given_up[j, k]))
                      for j in range(j_n) for k in range(r_n))
 
 
 def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.ndarray | None,
                captures_m: np.ndarray | None, capture_ring: np.ndarray | None, centroid_m: np.ndarray, *,
                view_min_fraction: float, view_max_gap_deg: float, lowest: np.ndarray | None = None,
-               fills_lowest: np.ndarray | None = None) -> RingCells:
+               fills_lowest: np.ndarray | None = None, given_up: np.ndarray | None = None) -> RingCells:
     """The cell rule of the module docstring.
 
     Args:
@@ -113,6 +118,8 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
             arc counts only these; None: every ring-0 capture.
         fills_lowest: (U,) bool, the UAVs flying that altitude; for the others ring 0's cells read as
             if its arc were flown (their images there add none to it). None: every UAV.
+        given_up: (J, R) bool, cells the stall rule gave up (:mod:`~n3dr.planning.stall`): covered,
+            and ranked with the covered cells. None: none.
     """
     j_n, r_n = geom.n_rings, geom.regions
     ratio_s = np.asarray(ratio_s, dtype=float)
@@ -154,7 +161,12 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         # live model lags (S_k = 0 everywhere) every such cell's ratio is 0, and the shortest travel
         # kept each UAV slow-orbiting its own flown cell on stall-valve images (session 24)
         need = np.where((need < 1.0) & closed, need + ARC_OPEN_FIRST, need)
-    return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed, need=need, holds=holds)
+    if given_up is not None:
+        given_up = np.asarray(given_up, dtype=bool).reshape(j_n, r_n)
+        covered = covered | given_up
+        need = np.where(given_up.T[None], np.maximum(need, 2.0), need)
+    return RingCells(seen=seen, arc=arc, covered=covered, photographed=photographed, need=need, holds=holds,
+                     given_up=given_up)
 
 
 def lowest_altitude(geom: OrbitGeometry, uavs: list[int], captures_m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
