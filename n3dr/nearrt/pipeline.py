@@ -400,6 +400,7 @@ class SfmPipeline(RefinerMixin):
         st: dict[str, float] = {}
         """Where this frame's time went (wall, seconds): ``*_wait_s`` queued for a process, ``*_s`` its run."""
         mark = time.monotonic()
+        added: asyncio.Future[Any] | None = None  # the owner's add_image, sent before the matching
 
         def lap(name: str, run_s: float | None = None) -> None:
             nonlocal mark
@@ -436,8 +437,14 @@ class SfmPipeline(RefinerMixin):
                 else CameraSpec.unknown(res.width, res.height)
             )
             assert res.feature_path is not None
-            await self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m, fr.prior_source))
-            lap("add_image")
+            # into the database while the image is matched: the owner serves one call at a time and
+            # is often busy registering (an add_image waited 0.2 s at the median, 0.9 s at p95, in a
+            # static orbit of the tall scene), and matching needs only the feature files. Its calls
+            # run in the order they are sent, so this image is in the database before any match of
+            # it (its own, or a later image's against it) is written.
+            added = asyncio.ensure_future(
+                self._owner("add_image", ImageItem(fr.key, fr.uav, res.feature_path, spec, fr.prior_m, fr.prior_source)))
+            await asyncio.sleep(0)  # let it send the call before any later frame can match against this one
             cands = select_match_candidates(
                 fr.prior_m, self._ingested_priors,
                 n_neighbors=self.cfg.match_neighbors, n_recent=self.cfg.match_recent,
@@ -465,6 +472,9 @@ class SfmPipeline(RefinerMixin):
                     self.timings["match_s"] += mr.elapsed_s
                     paths.append(mr.out_path)
                 lap("match", max(mr.elapsed_s for mr in results))
+            await added
+            added = None
+            lap("add_image")  # what the owner's add_image still took after the matching
             waiter: asyncio.Future[bool] = asyncio.get_running_loop().create_future()
             self._reg_waiters[fr.key] = waiter
             await self._owner("add_matches", paths, fr.key)
@@ -480,6 +490,8 @@ class SfmPipeline(RefinerMixin):
             log.exception("sfm: frame %s failed", fr.key)
             self._skip(fr.key, f"failed: {type(e).__name__}: {e}")
         finally:
+            if added is not None:  # the frame failed while matching: the owner's answer is not needed
+                added.add_done_callback(lambda t: t.cancelled() or t.exception())
             self._reg_waiters.pop(fr.key, None)
             self.frame_s.append(time.monotonic() - p.t_in)
             self.frame_stages.append(st)
