@@ -48,3 +48,16 @@ def test_plain_status_lines(tmp_path: Path) -> None:
     PlainStatus(out).update(d)
     text = out.getvalue()
     assert "event" in text and "sim0 scan" in text and "coverage: 50.00/40" in text
+
+
+def test_a_region_given_up_by_the_stall_rule_is_shown(tmp_path: Path) -> None:
+    d = _daemon(tmp_path)
+    regions = tuple(RegionScore(k, s, s, (0, 0, 1), 40.0, covered=True, given_up=k == 3)
+                    for k, s in enumerate((50, 45, 40, 12)))
+    d.last_decision = CoverageDecision("algorithm1", regions, True, (), (0.0, 0.0, 1.0))
+    bars = coverage_bars(d)
+    assert "given up (stall rule)" in bars[3] and "given up" not in bars[0]
+    assert bars[-1] == "covered: every region reached its threshold or was given up (R3)"
+    out = io.StringIO()
+    PlainStatus(out).update(d)
+    assert "12.00/40 given up covered" in out.getvalue()
