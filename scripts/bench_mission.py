@@ -247,10 +247,14 @@ def main() -> int:
     p.add_argument("--baseline-tree", default=None, metavar="DIR",
                    help="also fly every policy row from this checkout (e.g. `git archive` of the commit before a change), "
                         "tree 'before', right after the same row from this one ('after')")
+    p.add_argument("--after-set", action="append", default=[], metavar="K=V",
+                   help="config override for the 'after' rows only (with --baseline-tree: an A/B of one setting, e.g. "
+                        "the baseline tree this same checkout)")
     a = p.parse_args()
     work = Path(a.workdir)
     work.mkdir(parents=True, exist_ok=True)
     extra = [x for s in a.set for x in ("--set", s)]
+    after_extra = [x for s in a.after_set for x in ("--set", s)]
     rows = []
     plan = []
     for scene in a.scenes.split(","):
@@ -268,7 +272,7 @@ def main() -> int:
         args = ["--uavs", "2", "--regions", "4", "--scene", scene, "--positioning", pos, "--policy", pol,
                 "--max-images", str(budget), "--time-limit", str(a.time_limit), "--set", f"sim.seed={seed}", *extra]
         for label, tree in trees:
-            rc, session, _, wall = fly(work, args, a.time_limit + 120, tree=tree)
+            rc, session, _, wall = fly(work, args + (after_extra if label == "after" else []), a.time_limit + 120, tree=tree)
             row = {"scene": scene, "seed": seed, "budget": budget, "policy": pol, "positioning": pos, "exit_code": rc,
                    "wall_s": round(wall, 1), "other_cpu_cores": LAST_OTHER_CORES, "cpu_s_by_role": LAST_CPU_S, "session": str(session) if session else None}
             if a.baseline_tree:

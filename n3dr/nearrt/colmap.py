@@ -90,6 +90,7 @@ def pipeline_options(cfg: SfmConfig, *, refine_intrinsics: bool, use_priors: boo
     o.ba_refine_principal_point = False
     o.use_prior_position = bool(use_priors)
     o.use_robust_loss_on_prior_position = True
+    o.ba_local_max_refinements = int(cfg.local_ba_max_refinements)
     o.mapper.num_threads = 1
     o.mapper.init_min_num_inliers = int(cfg.init_min_num_inliers)
     o.mapper.init_min_tri_angle = float(cfg.init_min_tri_angle_deg)

@@ -139,6 +139,10 @@ class SfmConfig(Section):
     requeue_after_new_images: int = Field(
         10, ge=1, description="Images given up on are tried again once this many more images are registered."
     )
+    local_ba_max_refinements: int = Field(
+        2, ge=1, le=10,
+        description="Live model: rounds of local BA + retriangulation after each registered image (COLMAP: 2).",
+    )
     global_ba_max_refinements: int = Field(2, ge=1, description="Live model: rounds of retriangulation + global BA per refinement (COLMAP: 5).")
     global_ba_max_iterations: int = Field(50, ge=5, description="Live model: solver iterations of each global BA.")
     global_ba_max_time_s: float = Field(
