@@ -28,6 +28,10 @@ class FlightConfig(Section):
         True,
         description="Dynamic policies: skip a scan frame closer than the capture arc (radius x capture_spacing_deg, 3D) to any image already stored (counted as revisit): a slow orbit's way back over its arc adds no new viewpoint.",
     )
+    stall_valve_per_uav: bool = Field(
+        True,
+        description="Dynamic policies: a UAV that stored no image for 3 s in a cell the planner still wants photographed gets the stall valve (half the capture spacing, no revisit skip) on its own, not only when no UAV stored one; without it an arc hole narrower than twice the capture spacing is never filled.",
+    )
     static_capture_spacing_deg: float | Literal["auto"] = Field(
         "auto",
         description="Static orbit: arc between stored images, or auto: the UAVs' whole orbit (rings x 360 degrees each; the shared top ring 360/n_uavs) spread evenly over the image budget.",

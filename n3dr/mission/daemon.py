@@ -124,6 +124,7 @@ class MissionDaemon(ClosedLoop, UavTasks):
             lowest_ring_m=[min(self.orbit.altitude_m(i, r) for r in range(self.orbit.n_rings)) for i in range(n)],
             lowest_ring_spacing_rad=None if f.lowest_ring_capture_spacing_deg is None
             else math.radians(f.lowest_ring_capture_spacing_deg),
+            open_cell=self._in_open_cell if self.policy != "static" and f.stall_valve_per_uav else None,
         )
         self._run_ended: set[int] = set()
         """UAVs whose run of new images ended (``FrameRecorder.on_run_end``), merged once their last

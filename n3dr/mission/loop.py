@@ -34,6 +34,13 @@ class ClosedLoop:
             return False
         return not self.recorder.stalled()
 
+    def _in_open_cell(self, uav: int, position_m: tuple[float, float, float]) -> bool:
+        """The (region, ring) cell at ``position_m`` is one the latest decision still wants photographed
+        (the recorder's own stall valve for ``uav``, :meth:`~n3dr.mission.recorder.FrameRecorder.valve_open`)."""
+        if self.last_decision is None or self.last_decision.terminate:
+            return False
+        return (self.region_of(position_m), self.ring_of(position_m)) not in self.covered_cells
+
     def _on_stored(self, fr: StoredFrame) -> None:
         self.capture_positions.append(tuple(float(v) for v in fr.prior_m))
         self.capture_uavs.append(int(fr.uav))

@@ -72,8 +72,14 @@ class FrameRecorder:
                  center_m: tuple[float, float, float] | None = None, motion_window_s: float = 0.25,
                  covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
                  on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None,
-                 lowest_ring_m: list[float] | None = None, lowest_ring_spacing_rad: float | None = None) -> None:
+                 lowest_ring_m: list[float] | None = None, lowest_ring_spacing_rad: float | None = None,
+                 open_cell: Callable[[int, tuple[float, float, float]], bool] | None = None) -> None:
         self.session = session
+        self.open_cell = open_cell
+        """Dynamic policies: ``open_cell(uav, position)`` is true where the latest coverage decision
+        still wants the UAV's (region, ring) cell photographed. A UAV there that stored nothing for
+        ``STALL_S`` gets the stall valve on its own (:meth:`valve_open`), whatever the other UAV
+        stores. None: the valve opens only when no UAV stored an image (the rule before session 28)."""
         self.lowest_ring_m = lowest_ring_m
         self.lowest_ring_spacing_rad = lowest_ring_spacing_rad
         """Dynamic policies on an orbit plan with several rings: the capture spacing of frames taken
@@ -139,6 +145,23 @@ class FrameRecorder:
         """No UAV stored an image for ``STALL_S`` (since the first one)."""
         last = max((c.last_stored_mono or 0.0) for c in self.counts)
         return last > 0.0 and time.monotonic() - last >= STALL_S
+
+    def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
+        """The stall valve for a scan frame of ``uav`` at ``pos``: halved spacing, no revisit skip.
+
+        Open when no UAV stored an image for ``STALL_S`` (:meth:`stalled`), or when this UAV stored
+        none for that long in a cell the planner still wants photographed (``open_cell``). The second
+        case is a hole in an arc narrower than twice the capture spacing: no frame in it is a capture
+        spacing from the UAV's last image *and* from every image it stored, so nothing is stored
+        there, and the other UAV's valve images (one every ~3 s) kept the shared valve shut
+        (measured, session 28: tall, seed 1, a 30.5° hole on ring 1 held for 27 s until the stall
+        rule gave the cell up)."""
+        if self.stalled():
+            return True
+        if self.open_cell is None:
+            return False
+        last = self.counts[uav].last_stored_mono
+        return last is not None and time.monotonic() - last >= STALL_S and self.open_cell(uav, pos)
 
     @property
     def stored_total(self) -> int:
@@ -256,10 +279,11 @@ class FrameRecorder:
         # a 29.7° hole on printed's side ring, the UAV's last image 14.6° from where its slow orbit
         # turned, 16° spacing: nothing stored for 70 s, the mission ended on its time limit)
         base = self.spacing_at(uav, pos)
-        spacing = 0.5 * base if self.novel_only and pilot.state == PilotState.SCAN and self.stalled() else base
+        valve = self.novel_only and pilot.state == PilotState.SCAN and self.valve_open(uav, pos)
+        spacing = 0.5 * base if valve else base
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, spacing):
             return self._skip(uav, "spacing")
-        if not forced and self.novel_only and pilot.state == PilotState.SCAN and not self.stalled() \
+        if not forced and self.novel_only and pilot.state == PilotState.SCAN and not valve \
                 and revisits(self._stored_m[uav], pos, self.radius_m, base):
             return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:

@@ -116,3 +116,50 @@ def test_the_lowest_ring_has_its_own_capture_spacing() -> None:
     assert not revisits([_at(0.0)], _at(13.0), 0.6, rec.spacing_at(0, _at(13.0)))
     up = _at(13.0, z=1.33)
     assert not moved_enough((_at(0.0, z=1.33), 0.0), (up, 0.0), 0.6, rec.spacing_at(0, up))
+
+
+def test_a_uav_held_in_a_narrow_arc_hole_gets_the_stall_valve_on_its_own() -> None:
+    """Session 28's stall (tall, seed 1): UAV 1 held in a 30.5° hole between its images at 0.4° and
+    30.9°. No frame in it is 16° (the capture spacing) from both, so each was skipped (``revisit`` or
+    ``spacing``), and UAV 0's images every ~3 s kept the shared valve (no UAV stored for 3 s) shut.
+    A frame at 14° lies 16.9° from the last image (far enough) but 13.6° from the one at 0.4° (a
+    revisit). With ``open_cell`` the UAV's own 3 s without an image opens the valve in a cell the
+    planner still wants photographed (half the spacing, no revisit skip): the frame is stored and
+    splits the hole into 13.6° and 16.9°."""
+    import asyncio
+    import time
+    from types import SimpleNamespace
+
+    stored: list = []
+
+    class FakeSession:
+        def add_frame(self, **kw):
+            return SimpleNamespace(file=f"images/uav{kw['uav']}/x.png")
+
+        def resolve(self, f):
+            return f
+
+    def run(open_cell) -> dict:
+        rec = _recorder([])
+        rec.session, rec.on_stored, rec.open_cell = FakeSession(), stored.append, open_cell
+        for p in (_at(0.4, z=1.1), _at(30.9, z=1.1)):
+            rec._stored_m[1].append(p)
+        rec._last[1] = (_at(30.9, z=1.1), math.radians(30.9) + math.pi)
+        now = time.monotonic()
+        rec.counts[0].last_stored_mono = now - 1.0  # UAV 0 stored a second ago: the shared valve is shut
+        rec.counts[1].last_stored_mono = now - 4.0  # UAV 1 nothing for 4 s
+        h = PoseHistory()
+        for k in range(11):
+            h.add(Telemetry(20.0 + 0.025 * k, 0, _at(14.0, z=1.1), math.radians(14.0) + math.pi))
+        frame = SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None)
+        pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(15.6)[:2], 1.1, 0.0))
+        asyncio.run(rec._handle(1, frame, pilot, h))
+        return {"skipped": dict(rec.counts[1].skipped), "stored": rec.counts[1].stored}
+
+    assert not _recorder([]).valve_open(1, _at(14.0))  # nobody stored anything yet: no valve
+    before = run(None)  # the shared valve only
+    assert before["stored"] == 0 and sum(before["skipped"].values()) == 1, before
+    assert run(lambda uav, pos: False)["stored"] == 0  # a covered cell: no valve of its own
+    after = run(lambda uav, pos: uav == 1)
+    assert after == {"skipped": {}, "stored": 1}, after
+    assert len(stored) == 1 and stored[0].uav == 1
