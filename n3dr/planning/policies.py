@@ -114,7 +114,7 @@ class PlannerSettings:
     """The stall rule (:mod:`~n3dr.planning.stall`): decisions a cell must be flown without progress
     before it is given up (0: off)."""
     stall_s: float = 20.0
-    """... and seconds."""
+    """The stall rule: seconds a cell must be flown without progress as well."""
 
 
 def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = None) -> PlannerSettings:
