@@ -285,7 +285,10 @@ def main() -> int:
     if a.ingest_s > 0:
         args = ["--uavs", "2", "--regions", "4", "--positioning", a.positioning, "--policy", "algorithm1",
                 "--max-images", "100000", "--time-limit", str(a.ingest_s), "--set", "sim.camera_rate_hz=10",
-                "--set", "mission.flight.capture_spacing_deg=0.11", "--set", "mission.tau_coverage=1000000", *extra]
+                "--set", "mission.flight.capture_spacing_deg=0.11", "--set", "mission.tau_coverage=1000000",
+                # an unreachable τ: no region's S_k / τ_k can rise, so the stall rule would give every cell up and
+                # end the run "covered" after ~200 s with the regions' frames skipped (session 28)
+                "--set", "planning.stall_decisions=0", *extra]
         # the daemon lands, waits up to mission.flight.final_merge_timeout_s (60 s) for the last merge and
         # 30 s for SfM to close (then kills its processes): give it that and the landing before killing it
         rc, session, mem, wall = fly(work, args, a.ingest_s + 300, sample_memory=True)
