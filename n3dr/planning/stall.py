@@ -14,7 +14,8 @@ that ring's). A cell's **progress** is the vector (S_k / τ_k capped at 1, f_k, 
 decision's scores; it rises when any part rises by more than :data:`PROGRESS_EPS` over the best
 seen so far. A cell that is not covered, has been flown in ``min_decisions`` decisions and for
 ``min_s`` seconds (the time between consecutive decisions in which it was flown) since its
-progress last rose, is **given up**: from then on the planner counts it as covered
+progress last rose, and that has some SfM points (S_k > 0: a cell without any waits for the live
+SfM, not for the flight), is **given up**: from then on the planner counts it as covered
 (:func:`~n3dr.planning.policies.decide`, ``given_up``), so the UAVs go elsewhere and the mission
 ends when everything else is covered. Each give-up is journaled with its scores, so the operator
 sees which part of the object the stop rule could not confirm.
@@ -153,7 +154,10 @@ class StallTracker:
                 st.decisions += 1
             else:
                 st.last_flown_t = None  # the time until it is flown again does not count
-            if st.decisions >= self.min_decisions and st.flown_s >= self.min_s:
+            # a cell without a single SfM point (S_k = 0; gain: no covered bin) waits for the SfM, not
+            # for the flight: measured (session 28, gain, budget 150), region 2 was given up at 35 s
+            # with score 0 and reached 0.48 at 45 s, when the live model took its images in
+            if st.decisions >= self.min_decisions and st.flown_s >= self.min_s and v[0] > 0.0:
                 g = GivenUp(cell[0], cell[1], st.decisions, st.flown_s, decision.iteration, *parts)
                 self.given_up[cell] = g
                 self._streaks.pop(cell, None)

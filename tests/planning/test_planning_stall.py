@@ -146,6 +146,15 @@ def test_seconds_count_only_while_flown_and_progress_restarts_the_streak(make_se
     (g,) = tr.observe(better, inside, 86.0)  # 3 decisions, 11 s
     assert (g.region, g.decisions, g.flown_s) == (3, 3, pytest.approx(11.0))
     assert tr.cells() == frozenset({(3, 0)}) and tr.observe(better, inside, 90.0) == []
+    # a cell without a single SfM point (S_3 = 0) is waiting for the SfM: never given up, and its
+    # first points are progress (measured: gain gave a region up at score 0, 10 s before its points came)
+    empty = dataclasses.replace(base, regions=tuple(dataclasses.replace(r, score=0.0) if r.index == 3 else r
+                                                    for r in base.regions))
+    tr = StallTracker(s.geom, min_decisions=3, min_s=10.0)
+    assert all(tr.observe(empty, inside, t) == [] for t in (0.0, 10.0, 20.0, 30.0, 40.0))
+    assert tr.observe(base, inside, 45.0) == [] and tr.observe(base, inside, 50.0) == []  # points came: a new streak
+    (g,) = tr.observe(base, inside, 56.0)
+    assert g.decisions == 3 and g.flown_s == pytest.approx(11.0) and g.ratio == 1.0
 
 
 def test_cells_with_rings_given_up_are_covered_and_ranked_last(make_settings):
