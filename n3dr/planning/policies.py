@@ -459,6 +459,8 @@ def decide(
     states = sorted(states, key=lambda s: s.uav)
     prep = _prepare(inp, settings)
     c = prep.centroid_m
+    # (J, R) the cells the stall rule gave up; without cells (one ring, gain) ring 0 stands for the region
+    gone = np.array([[(k, j) in given_up for k in range(g.regions)] for j in range(g.n_rings)])
     points, taus, stats = region_scores(prep, settings, inp.camera_centers_m)
     centers = [tuple(float(v) for v in g.orbit_point(float(g.region_center_azimuth(k)), g.altitude_m)) for k in range(g.regions)]
 
@@ -477,8 +479,7 @@ def decide(
             prep, g, good, n_bins=settings.gain_direction_bins, min_points_per_bin=settings.gain_min_points_per_bin, max_incidence_deg=settings.max_incidence_deg
         )
         scores = cov.fraction
-        gone = np.array([(k, 0) in given_up for k in range(g.regions)])
-        covered = (scores >= settings.gain_terminate_fraction) | gone
+        covered = (scores >= settings.gain_terminate_fraction) | gone[0]
         terminate = bool(covered.all())
         seen, photographed, arc = None, np.zeros(g.regions, bool), None
     elif g.n_rings > 1:  # the arc rule per (ring, region) cell
@@ -489,7 +490,6 @@ def decide(
         seen = None if view is None else view.fraction
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
         lowest, fills = (None, None) if cams is None else lowest_altitude(g, [st.uav for st in states], cams)
-        gone = np.array([[(k, j) in given_up for k in range(g.regions)] for j in range(g.n_rings)])
         cells = ring_cells(g, len(states), ratio_s, seen, cams, cam_rings, c,
                            view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg,
                            lowest=lowest, fills_lowest=fills, given_up=gone)
@@ -511,8 +511,7 @@ def decide(
         if arc is not None:
             ratio_u = np.minimum(ratio_u, np.minimum(_hole(pooled_arc)[None, :], _hole(ring_arc)))
             ratio = np.minimum(ratio, _hole(arc))
-        gone = np.array([(k, 0) in given_up for k in range(g.regions)])
-        covered = (ratio >= 1.0) | gone
+        covered = (ratio >= 1.0) | gone[0]
         photographed = np.zeros(g.regions, bool) if seen is None else seen >= settings.view_min_fraction
         if arc is not None:
             photographed &= arc >= 1.0 - 1e-9
@@ -535,7 +534,7 @@ def decide(
             candidates: list = (ranked_cells(np.round(need, 9), states, g) if cells is not None
                                 else ranked_tuples(np.round(need, 9), states, g))
         else:
-            observable = np.where(gone[:, None], False, cov.observable)  # given-up regions promise no gain
+            observable = np.where(gone[0][:, None], False, cov.observable)  # given-up regions promise no gain
             candidates = _gain_candidates(observable, cov.deficit, states, g, settings.gain_travel_offset_m)
             if g.n_rings > 1:  # gain has no rings of its own: each region on its least flown ring
                 cams = _view_cameras(inp)
@@ -548,7 +547,7 @@ def decide(
     regions = tuple(RegionScore(k, float(scores[k]), int(points[k]), centers[k], None if is_gain else float(taus[k]),
                                 None if seen is None else float(seen[k]), bool(covered[k]), bool(photographed[k]),
                                 None if arc is None else float(arc[k]),
-                                bool(gone[k] if gone.ndim == 1 else gone[:, k].any()))
+                                bool(gone[:, k].any()))
                     for k in range(g.regions))
     return CoverageDecision(
         policy=policy,

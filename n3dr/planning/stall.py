@@ -31,6 +31,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from n3dr.planning.assignment import UavState, current_region
+from n3dr.planning.view_coverage import capture_rings
+
 PROGRESS_EPS = np.array([0.01, 0.002, 0.002])
 """Smallest rise of (S_k / τ_k, f_k, a_jk) that counts as progress: 1 % of τ_k; f_k and a_jk one
 sample in ~500 (a region's hull has 300–900 samples at the default 1.5 cm spacing; its arc is
@@ -92,13 +95,13 @@ def _vector(parts: tuple[float, float | None, float | None]) -> np.ndarray:
 
 
 def uav_cell(position_m, uav: int, geom) -> tuple[int, int]:
-    """The (region, ring) cell a UAV at ``position_m`` is in: its azimuth's region, the ring whose
-    altitude for this UAV (Δz included) is nearest its height."""
-    from n3dr.planning.assignment import UavState, current_region
-
-    k = current_region(UavState(int(uav), tuple(float(v) for v in position_m)), geom)
-    z = float(position_m[2])
-    j = int(np.argmin([abs(z - geom.cell_altitude_m(int(uav), j)) for j in range(geom.n_rings)]))
+    """The (region, ring) cell a UAV at ``position_m`` is in: its azimuth's region
+    (:func:`~n3dr.planning.assignment.current_region`) and its capture ring
+    (:func:`~n3dr.planning.view_coverage.capture_rings`: the ring whose altitude for this UAV,
+    Δz included, is nearest its height)."""
+    pos = tuple(float(v) for v in position_m)
+    k = current_region(UavState(int(uav), pos), geom)
+    j = int(capture_rings(np.asarray([pos]), geom, np.asarray([int(uav)]))[0])
     return k, j
 
 
