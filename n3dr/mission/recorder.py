@@ -147,7 +147,7 @@ class FrameRecorder:
         return last > 0.0 and time.monotonic() - last >= STALL_S
 
     def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
-        """The stall valve for a scan frame of ``uav`` at ``pos``: halved spacing, no revisit skip.
+        """The stall valve for a scan frame of ``uav`` at ``pos``: halved spacing (also the revisit rule's).
 
         Open when no UAV stored an image for ``STALL_S`` (:meth:`stalled`), or when this UAV stored
         none for that long in a cell the planner still wants photographed (``open_cell``). The second
@@ -283,8 +283,12 @@ class FrameRecorder:
         spacing = 0.5 * base if valve else base
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, spacing):
             return self._skip(uav, "spacing")
-        if not forced and self.novel_only and pilot.state == PilotState.SCAN and not valve \
-                and revisits(self._stored_m[uav], pos, self.radius_m, base):
+        # the revisit rule stays on under the valve, at its halved spacing: a hole wider than the
+        # spacing has a middle more than half of it from both its ends, while a frame back at an image
+        # already stored adds no view (session 29: a UAV held 22 s by a 26° hole on the top ring
+        # stored 5 valve images at 18-29°, three within 1° of earlier ones, none in the hole)
+        if not forced and self.novel_only and pilot.state == PilotState.SCAN \
+                and revisits(self._stored_m[uav], pos, self.radius_m, spacing):
             return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()

@@ -118,48 +118,71 @@ def test_the_lowest_ring_has_its_own_capture_spacing() -> None:
     assert not moved_enough((_at(0.0, z=1.33), 0.0), (up, 0.0), 0.6, rec.spacing_at(0, up))
 
 
+class _FakeSession:
+    def add_frame(self, **kw):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(file=f"images/uav{kw['uav']}/x.png")
+
+    def resolve(self, f):
+        return f
+
+
+def _valve_frame(stored_deg: tuple[float, ...], frame_deg: float, open_cell, stored: list, z: float = 1.1) -> dict:
+    """UAV 1 stored images at ``stored_deg`` (the last one last) and nothing for 4 s, UAV 0 one a
+    second ago (the shared valve is shut); its next scan frame is taken at ``frame_deg``."""
+    import asyncio
+    import time
+    from types import SimpleNamespace
+
+    rec = _recorder([])
+    rec.session, rec.on_stored, rec.open_cell = _FakeSession(), stored.append, open_cell
+    for a in stored_deg:
+        rec._stored_m[1].append(_at(a, z=z))
+    rec._last[1] = (_at(stored_deg[-1], z=z), math.radians(stored_deg[-1]) + math.pi)
+    now = time.monotonic()
+    rec.counts[0].last_stored_mono = now - 1.0
+    rec.counts[1].last_stored_mono = now - 4.0
+    h = PoseHistory()
+    for k in range(11):
+        h.add(Telemetry(20.0 + 0.025 * k, 0, _at(frame_deg, z=z), math.radians(frame_deg) + math.pi))
+    frame = SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None)
+    pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(frame_deg)[:2], z, 0.0))
+    asyncio.run(rec._handle(1, frame, pilot, h))
+    return {"skipped": dict(rec.counts[1].skipped), "stored": rec.counts[1].stored}
+
+
 def test_a_uav_held_in_a_narrow_arc_hole_gets_the_stall_valve_on_its_own() -> None:
     """Session 28's stall (tall, seed 1): UAV 1 held in a 30.5° hole between its images at 0.4° and
     30.9°. No frame in it is 16° (the capture spacing) from both, so each was skipped (``revisit`` or
     ``spacing``), and UAV 0's images every ~3 s kept the shared valve (no UAV stored for 3 s) shut.
     A frame at 14° lies 16.9° from the last image (far enough) but 13.6° from the one at 0.4° (a
     revisit). With ``open_cell`` the UAV's own 3 s without an image opens the valve in a cell the
-    planner still wants photographed (half the spacing, no revisit skip): the frame is stored and
-    splits the hole into 13.6° and 16.9°."""
-    import asyncio
-    import time
-    from types import SimpleNamespace
-
+    planner still wants photographed (half the spacing, for the revisit rule too): the frame is
+    stored and splits the hole into 13.6° and 16.9°."""
     stored: list = []
-
-    class FakeSession:
-        def add_frame(self, **kw):
-            return SimpleNamespace(file=f"images/uav{kw['uav']}/x.png")
-
-        def resolve(self, f):
-            return f
-
-    def run(open_cell) -> dict:
-        rec = _recorder([])
-        rec.session, rec.on_stored, rec.open_cell = FakeSession(), stored.append, open_cell
-        for p in (_at(0.4, z=1.1), _at(30.9, z=1.1)):
-            rec._stored_m[1].append(p)
-        rec._last[1] = (_at(30.9, z=1.1), math.radians(30.9) + math.pi)
-        now = time.monotonic()
-        rec.counts[0].last_stored_mono = now - 1.0  # UAV 0 stored a second ago: the shared valve is shut
-        rec.counts[1].last_stored_mono = now - 4.0  # UAV 1 nothing for 4 s
-        h = PoseHistory()
-        for k in range(11):
-            h.add(Telemetry(20.0 + 0.025 * k, 0, _at(14.0, z=1.1), math.radians(14.0) + math.pi))
-        frame = SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None)
-        pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(15.6)[:2], 1.1, 0.0))
-        asyncio.run(rec._handle(1, frame, pilot, h))
-        return {"skipped": dict(rec.counts[1].skipped), "stored": rec.counts[1].stored}
-
     assert not _recorder([]).valve_open(1, _at(14.0))  # nobody stored anything yet: no valve
-    before = run(None)  # the shared valve only
+    before = _valve_frame((0.4, 30.9), 14.0, None, stored)  # the shared valve only
     assert before["stored"] == 0 and sum(before["skipped"].values()) == 1, before
-    assert run(lambda uav, pos: False)["stored"] == 0  # a covered cell: no valve of its own
-    after = run(lambda uav, pos: uav == 1)
+    assert _valve_frame((0.4, 30.9), 14.0, lambda uav, pos: False, stored)["stored"] == 0  # a covered cell
+    after = _valve_frame((0.4, 30.9), 14.0, lambda uav, pos: uav == 1, stored)
     assert after == {"skipped": {}, "stored": 1}, after
     assert len(stored) == 1 and stored[0].uav == 1
+
+
+def test_the_stall_valve_stores_in_the_hole_not_back_at_an_image() -> None:
+    """Session 29 (printed, seed 1, the top ring): UAV 1 closed its ring with a 26° hole between its
+    images at 353° and 19° and was held there for 22 s; each valve opening stored the frame of the
+    moment, wherever its slow orbit had taken it: 28°, then 19°, 29° and 18° again, within 1° of
+    images it had, and nothing in the hole. Under the valve the revisit rule keeps half the spacing:
+    back at 19.5° (0.5° from an image) the frame is a revisit, in the hole at 6° (13° from both
+    ends) it is stored."""
+    stored: list = []
+    ring = (353.0, 19.0, 28.0)
+    back = _valve_frame(ring, 19.5, lambda uav, pos: True, stored, z=1.32)
+    assert back == {"skipped": {"revisit": 1}, "stored": 0}, back
+    hole = _valve_frame(ring, 6.0, lambda uav, pos: True, stored, z=1.32)
+    assert hole == {"skipped": {}, "stored": 1}, hole
+    # the valve's own spacing: 9° on from the last image is enough (half of 16°), 7° is not
+    assert _valve_frame((353.0, 19.0), 28.0, lambda uav, pos: True, stored, z=1.32)["stored"] == 1
+    assert _valve_frame((353.0, 19.0), 26.0, lambda uav, pos: True, stored, z=1.32)["skipped"] == {"spacing": 1}
