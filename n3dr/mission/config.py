@@ -17,8 +17,8 @@ class FlightConfig(Section):
         description="Dynamic policies: an image is stored when its UAV moved at least this orbit arc (radius x angle) or turned this much since its last stored image (about 20 degrees apart with the lab's 5 fps frames at 0.3 m/s; the planner's arc rule, planning.view_max_gap_deg / view_max_ring_gap_deg, asks for no larger holes).",
     )
     lowest_ring_capture_spacing_deg: float | None = Field(
-        None, gt=0.1, le=90.0,
-        description="Dynamic policies on orbit plans with several rings: the capture spacing on each UAV's lowest ring (the object's lowest parts and down-facing relief are seen from there only); none: capture_spacing_deg everywhere.",
+        9.0, gt=0.1, le=90.0,
+        description="Dynamic policies on orbit plans with several rings: the capture spacing on each UAV's lowest ring (the object's lowest parts and down-facing relief are seen from there only: a denser lowest ring reached the static orbit's coverage on printed, session 29); none: capture_spacing_deg everywhere.",
     )
     capture_in_covered_regions: bool = Field(
         False,

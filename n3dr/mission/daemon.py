@@ -125,6 +125,7 @@ class MissionDaemon(ClosedLoop, UavTasks):
             lowest_ring_spacing_rad=None if f.lowest_ring_capture_spacing_deg is None
             else math.radians(f.lowest_ring_capture_spacing_deg),
             open_cell=self._in_open_cell if self.policy != "static" and f.stall_valve_per_uav else None,
+            in_transit=self.strategy.in_transit if isinstance(self.strategy, DynamicScan) else None,
         )
         self._run_ended: set[int] = set()
         """UAVs whose run of new images ended (``FrameRecorder.on_run_end``), merged once their last

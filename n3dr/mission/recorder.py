@@ -73,8 +73,15 @@ class FrameRecorder:
                  covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
                  on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None,
                  lowest_ring_m: list[float] | None = None, lowest_ring_spacing_rad: float | None = None,
-                 open_cell: Callable[[int, tuple[float, float, float]], bool] | None = None) -> None:
+                 open_cell: Callable[[int, tuple[float, float, float]], bool] | None = None,
+                 in_transit: Callable[[int], bool] | None = None) -> None:
         self.session = session
+        self.in_transit = in_transit
+        """Dynamic policies: ``in_transit(uav)`` is true while the UAV flies the path of a plan to its
+        goal (not yet holding there). Its valve stays shut (:meth:`valve_open`): the stall the valve
+        cures is a UAV *held* in a hole; on its way a UAV is going where the planner sent it, and
+        valve images there land between images it has (session 29: 3 of 59 images of a mission were
+        stored in transit at half the spacing, 4-9° from their neighbours). None: no such gate."""
         self.open_cell = open_cell
         """Dynamic policies: ``open_cell(uav, position)`` is true where the latest coverage decision
         still wants the UAV's (region, ring) cell photographed. A UAV there that stored nothing for
@@ -149,6 +156,7 @@ class FrameRecorder:
     def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
         """The stall valve for a scan frame of ``uav`` at ``pos``: halved spacing (also the revisit rule's).
 
+        Shut while the UAV is in transit to a plan's goal (``in_transit``).
         Open when no UAV stored an image for ``STALL_S`` (:meth:`stalled`), or when this UAV stored
         none for that long in a cell the planner still wants photographed (``open_cell``). The second
         case is a hole in an arc narrower than twice the capture spacing: no frame in it is a capture
@@ -156,6 +164,8 @@ class FrameRecorder:
         there, and the other UAV's valve images (one every ~3 s) kept the shared valve shut
         (measured, session 28: tall, seed 1, a 30.5° hole on ring 1 held for 27 s until the stall
         rule gave the cell up)."""
+        if self.in_transit is not None and self.in_transit(uav):
+            return False
         if self.stalled():
             return True
         if self.open_cell is None:

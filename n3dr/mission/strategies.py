@@ -69,6 +69,12 @@ class DynamicScan:
         self.plans: list[Any] = [None] * n_uavs
         self.events = [asyncio.Event() for _ in range(n_uavs)]
         self.current: list[Any] = [None] * n_uavs
+        self.transit: list[bool] = [False] * n_uavs
+        """Per UAV: flying a plan's path to its goal (False once it holds or slow-orbits there)."""
+
+    def in_transit(self, uav: int) -> bool:
+        """UAV ``uav`` flies a plan's path to its goal (the recorder's stall valve stays shut)."""
+        return self.transit[uav]
 
     def set_plan(self, uav: int, plan: Any, *, keep_same: bool = False) -> bool:
         """Newest plan wins: the pilot leaves whatever it flies for it at once — unless ``keep_same``
@@ -113,11 +119,15 @@ class DynamicScan:
                                            position_m=[round(v, 3) for v in plan.position_m], yaw_rad=round(plan.yaw_rad, 3),
                                            segments=len(plan.path), duration_s=round(plan.duration_s, 2))
                 preempted = False
-                for wp in plan.path:
-                    if await pilot.go_to((*wp.position_m, wp.yaw_rad), max(wp.duration_s, 0.1), wake_on=ev):
-                        preempted = True
-                        break
-                    pilot._check_airworthy()
+                self.transit[i] = True
+                try:
+                    for wp in plan.path:
+                        if await pilot.go_to((*wp.position_m, wp.yaw_rad), max(wp.duration_s, 0.1), wake_on=ev):
+                            preempted = True
+                            break
+                        pilot._check_airworthy()
+                finally:
+                    self.transit[i] = False
                 if preempted:
                     continue
                 hold = list(plan.slow_orbit)

@@ -128,7 +128,8 @@ class _FakeSession:
         return f
 
 
-def _valve_frame(stored_deg: tuple[float, ...], frame_deg: float, open_cell, stored: list, z: float = 1.1) -> dict:
+def _valve_frame(stored_deg: tuple[float, ...], frame_deg: float, open_cell, stored: list, z: float = 1.1,
+                 in_transit=None) -> dict:
     """UAV 1 stored images at ``stored_deg`` (the last one last) and nothing for 4 s, UAV 0 one a
     second ago (the shared valve is shut); its next scan frame is taken at ``frame_deg``."""
     import asyncio
@@ -136,7 +137,7 @@ def _valve_frame(stored_deg: tuple[float, ...], frame_deg: float, open_cell, sto
     from types import SimpleNamespace
 
     rec = _recorder([])
-    rec.session, rec.on_stored, rec.open_cell = _FakeSession(), stored.append, open_cell
+    rec.session, rec.on_stored, rec.open_cell, rec.in_transit = _FakeSession(), stored.append, open_cell, in_transit
     for a in stored_deg:
         rec._stored_m[1].append(_at(a, z=z))
     rec._last[1] = (_at(stored_deg[-1], z=z), math.radians(stored_deg[-1]) + math.pi)
@@ -186,3 +187,23 @@ def test_the_stall_valve_stores_in_the_hole_not_back_at_an_image() -> None:
     # the valve's own spacing: 9° on from the last image is enough (half of 16°), 7° is not
     assert _valve_frame((353.0, 19.0), 28.0, lambda uav, pos: True, stored, z=1.32)["stored"] == 1
     assert _valve_frame((353.0, 19.0), 26.0, lambda uav, pos: True, stored, z=1.32)["skipped"] == {"spacing": 1}
+
+
+def test_the_stall_valve_is_shut_while_the_uav_flies_to_its_goal() -> None:
+    """Session 29 (printed, seed 0): on its way to a hole the planner sent it to, UAV 0 stored valve
+    images at half the spacing in between images it had (117° between 108° and 121°, 94° between
+    89° and 98°). In transit (``in_transit``) the valve stays shut, whichever opened it (its own 3 s
+    in an open cell, or no UAV storing for 3 s); holding there, it opens."""
+    stored: list = []
+    ring = (353.0, 19.0, 28.0)
+    moving = _valve_frame(ring, 6.0, lambda uav, pos: True, stored, z=1.32, in_transit=lambda uav: uav == 1)
+    assert moving["stored"] == 0 and sum(moving["skipped"].values()) == 1, moving
+    holding = _valve_frame(ring, 6.0, lambda uav, pos: True, stored, z=1.32, in_transit=lambda uav: False)
+    assert holding == {"skipped": {}, "stored": 1}, holding
+    rec = _recorder([])
+    import time
+
+    rec.counts[0].last_stored_mono = rec.counts[1].last_stored_mono = time.monotonic() - 4.0  # nobody for 4 s
+    assert rec.valve_open(1, _at(6.0))
+    rec.in_transit = lambda uav: True
+    assert not rec.valve_open(1, _at(6.0))

@@ -91,3 +91,37 @@ def test_the_plan_flown_already_is_kept_and_a_new_one_preempts() -> None:
     assert set(pilot.yaws[:k]) <= {1.0, 1.01, 1.1, 1.11, 1.12} and pilot.yaws[k - 1] in (1.1, 1.11, 1.12)
     assert pilot.yaws[2:k].count(1.1) >= 2  # the slow orbit went on cycling
     assert pilot.yaws[k + 1] == 3.01
+
+
+def test_a_uav_is_in_transit_on_its_plans_path_only() -> None:
+    """``DynamicScan.in_transit``: true while the pilot flies a plan's go-to path, false on its slow
+    orbit there, and false again when a new plan preempts the path (the recorder's stall valve is
+    shut in transit, docs/architecture.md)."""
+    a = _plan(2, (-0.5, -0.5, 1.0), 1.0)
+
+    class Watch(_Pilot):
+        def __init__(self, scan: DynamicScan) -> None:
+            super().__init__()
+            self.scan, self.seen = scan, []
+
+        async def go_to(self, wp, duration_s=None, *, wake_on=None) -> bool:
+            self.seen.append((round(wp[3], 3), self.scan.in_transit(0)))
+            return await super().go_to(wp, duration_s, wake_on=wake_on)
+
+    async def fly() -> list[tuple[float, bool]]:
+        scan = DynamicScan(GEOM, LIMITS, (0.0, 0.0, 1.0), 1, journal=_Journal())
+        pilot = Watch(scan)
+        scan.set_plan(0, a)
+        task = asyncio.create_task(scan.scan(pilot))
+        while len(pilot.yaws) < 2 + 3:
+            await asyncio.sleep(0)
+        task.cancel()
+        try:
+            await task
+        except asyncio.CancelledError:
+            pass
+        assert not scan.in_transit(0)
+        return pilot.seen
+
+    seen = asyncio.run(fly())
+    assert seen[:5] == [(1.0, True), (1.01, True), (1.1, False), (1.11, False), (1.12, False)], seen
