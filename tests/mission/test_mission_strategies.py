@@ -5,6 +5,7 @@ has not grown since it was sent), the slow orbit goes on; a new one preempts at 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 
 from n3dr.mission.strategies import DynamicScan, same_plan
 from n3dr.planning.coverage import OrbitGeometry
@@ -116,10 +117,8 @@ def test_a_uav_is_in_transit_on_its_plans_path_only() -> None:
         while len(pilot.yaws) < 2 + 3:
             await asyncio.sleep(0)
         task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError):
             await task
-        except asyncio.CancelledError:
-            pass
         assert not scan.in_transit(0)
         return pilot.seen
 
