@@ -20,6 +20,10 @@ class FlightConfig(Section):
         9.0, gt=0.1, le=90.0,
         description="Dynamic policies on orbit plans with several rings: the capture spacing on each UAV's lowest ring (the object's lowest parts and down-facing relief are seen from there only: a denser lowest ring reached the static orbit's coverage on printed, session 29); none: capture_spacing_deg everywhere.",
     )
+    top_ring_capture_spacing_deg: float | None = Field(
+        None, gt=0.1, le=90.0,
+        description="Dynamic policies on orbit plans with a top ring (mission.top_ring): the capture spacing on it (planning.view_top_ring_max_gap_deg is its arc rule's gap); none: capture_spacing_deg.",
+    )
     capture_in_covered_regions: bool = Field(
         False,
         description="Dynamic policies: also store images where the latest coverage decision already has the region covered (S_k >= tau_k), e.g. flying through it to the next region; off: those frames are skipped (counted as covered_region), the budget goes to regions still uncovered.",

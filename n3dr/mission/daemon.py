@@ -124,6 +124,9 @@ class MissionDaemon(ClosedLoop, UavTasks):
             lowest_ring_m=[min(self.orbit.altitude_m(i, r) for r in range(self.orbit.n_rings)) for i in range(n)],
             lowest_ring_spacing_rad=None if f.lowest_ring_capture_spacing_deg is None
             else math.radians(f.lowest_ring_capture_spacing_deg),
+            top_ring_m=[self.orbit.altitude_m(i, self.orbit.n_rings - 1) for i in range(n)] if self.orbit.top_ring else None,
+            top_ring_spacing_rad=None if f.top_ring_capture_spacing_deg is None
+            else math.radians(f.top_ring_capture_spacing_deg),
             open_cell=self._in_open_cell if self.policy != "static" and f.stall_valve_per_uav else None,
             in_transit=self.strategy.in_transit if isinstance(self.strategy, DynamicScan) else None,
         )

@@ -73,6 +73,7 @@ class FrameRecorder:
                  covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
                  on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None,
                  lowest_ring_m: list[float] | None = None, lowest_ring_spacing_rad: float | None = None,
+                 top_ring_m: list[float] | None = None, top_ring_spacing_rad: float | None = None,
                  open_cell: Callable[[int, tuple[float, float, float]], bool] | None = None,
                  in_transit: Callable[[int], bool] | None = None) -> None:
         self.session = session
@@ -87,6 +88,11 @@ class FrameRecorder:
         still wants the UAV's (region, ring) cell photographed. A UAV there that stored nothing for
         ``STALL_S`` gets the stall valve on its own (:meth:`valve_open`), whatever the other UAV
         stores. None: the valve opens only when no UAV stored an image (the rule before session 28)."""
+        self.top_ring_m = top_ring_m
+        self.top_ring_spacing_rad = top_ring_spacing_rad
+        """Dynamic policies on an orbit plan with a top ring: the capture spacing of frames taken
+        within ``ring_change_tolerance_m`` of UAV ``i``'s top ring altitude ``top_ring_m[i]`` (None:
+        ``spacing_rad``)."""
         self.lowest_ring_m = lowest_ring_m
         self.lowest_ring_spacing_rad = lowest_ring_spacing_rad
         """Dynamic policies on an orbit plan with several rings: the capture spacing of frames taken
@@ -225,11 +231,17 @@ class FrameRecorder:
                 self.on_run_end(uav)
 
     def spacing_at(self, uav: int, pos: tuple[float, float, float]) -> float:
-        """The capture spacing (rad) of a frame of ``uav`` taken at ``pos``: the lowest ring's or ``spacing_rad``."""
-        if self.lowest_ring_spacing_rad is None or self.lowest_ring_m is None or self.ring_change_tolerance_m is None:
+        """The capture spacing (rad) of a frame of ``uav`` taken at ``pos``: the lowest ring's, the top
+        ring's or ``spacing_rad``."""
+        tol = self.ring_change_tolerance_m
+        if tol is None:
             return self.spacing_rad
-        if abs(pos[2] - self.lowest_ring_m[uav]) <= self.ring_change_tolerance_m:
+        if self.lowest_ring_spacing_rad is not None and self.lowest_ring_m is not None \
+                and abs(pos[2] - self.lowest_ring_m[uav]) <= tol:
             return self.lowest_ring_spacing_rad
+        if self.top_ring_spacing_rad is not None and self.top_ring_m is not None \
+                and abs(pos[2] - self.top_ring_m[uav]) <= tol:
+            return self.top_ring_spacing_rad
         return self.spacing_rad
 
     @property

@@ -59,6 +59,10 @@ class PlanningConfig(Section):
         32.0, ge=0.0, le=180.0,
         description="View rule with two or more UAVs: the same for each UAV altitude's (ring's) own captures, so every region is seen from every altitude; the UAV of the ring with the hole is sent there; 0 turns it off.",
     )
+    view_top_ring_max_gap_deg: float = Field(
+        0.0, ge=0.0, le=180.0,
+        description="View rule on orbit plans with a top ring (mission.top_ring): the largest gap between capture azimuths on the top ring's arc, degrees; its images see the top face from above, the side rings see the rest (mission.flight.top_ring_capture_spacing_deg spaces them); 0: view_max_gap_deg.",
+    )
     view_min_spread_deg: float = Field(10.0, ge=0.0, le=90.0, description="View rule: smallest spread of a seen sample's viewing rays (a well-conditioned triangulation; the evaluation's geometric coverage asks 5).")
     stall_decisions: int = Field(
         8, ge=0, le=1000,

@@ -82,6 +82,10 @@ class OrbitGeometry:
     ring_altitudes_m: tuple[float, ...] = ()
     """Altitudes of every ring of the orbit (empty: one ring at ``altitude_m``); the visibility
     rule samples each region's arc on all of them."""
+    top_ring: bool = False
+    """The last ring is the one added above the object to see its top face
+    (:attr:`~n3dr.planning.orbit.OrbitPlan.top_ring`): its arc rule has its own gap
+    (``planning.view_top_ring_max_gap_deg``)."""
 
     @property
     def rings_m(self) -> tuple[float, ...]:

@@ -110,6 +110,8 @@ class PlannerSettings:
     region's arc, degrees (0: no arc rule; :func:`~n3dr.planning.view_coverage.arc_coverage`)."""
     view_max_ring_gap_deg: float = 0.0
     """The same for each ring's (UAV altitude's) own captures, with two or more UAVs (0: off)."""
+    view_top_ring_max_gap_deg: float = 0.0
+    """The gap of the top ring's arc rule on orbit plans with a top ring (0: ``view_max_gap_deg``)."""
     stall_decisions: int = 0
     """The stall rule (:mod:`~n3dr.planning.stall`): decisions a cell must be flown without progress
     before it is given up (0: off)."""
@@ -141,6 +143,7 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         offset_rad=p.region_offset_rad,
         centroid_m=centroid,
         ring_altitudes_m=tuple(float(a) for a in orbit.ring_altitudes_m),
+        top_ring=bool(getattr(orbit, "top_ring", False)),
     )
     box = orbit.object_box_m()
     obj_box = None if box is None else (tuple(float(v) for v in box[0]), tuple(float(v) for v in box[1]))
@@ -187,9 +190,20 @@ def settings_from_config(config, orbit=None, *, cloud_m: np.ndarray | None = Non
         view_min_spread_deg=p.view_min_spread_deg,
         view_max_gap_deg=p.view_max_gap_deg,
         view_max_ring_gap_deg=p.view_max_ring_gap_deg,
+        view_top_ring_max_gap_deg=p.view_top_ring_max_gap_deg,
         stall_decisions=p.stall_decisions,
         stall_s=p.stall_s,
     )
+
+
+def ring_gaps_deg(geom: OrbitGeometry, settings: PlannerSettings) -> tuple[float, ...]:
+    """(J,) the arc rule's largest gap on each ring: ``view_max_gap_deg``, the top ring's
+    ``view_top_ring_max_gap_deg`` where the plan has one and it is set (its images see the top face
+    from above: the side rings see the rest, session 29)."""
+    gaps = [float(settings.view_max_gap_deg)] * geom.n_rings
+    if geom.top_ring and geom.n_rings > 1 and settings.view_max_gap_deg > 0 and settings.view_top_ring_max_gap_deg > 0:
+        gaps[-1] = float(settings.view_top_ring_max_gap_deg)
+    return tuple(gaps)
 
 
 @dataclass(frozen=True)
@@ -491,7 +505,7 @@ def decide(
         ratio_s = np.where(taus > 0, points / np.maximum(taus, 1), np.inf)
         lowest, fills = (None, None) if cams is None else lowest_altitude(g, [st.uav for st in states], cams)
         cells = ring_cells(g, len(states), ratio_s, seen, cams, cam_rings, c,
-                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=settings.view_max_gap_deg,
+                           view_min_fraction=settings.view_min_fraction, view_max_gap_deg=ring_gaps_deg(g, settings),
                            lowest=lowest, fills_lowest=fills, given_up=gone)
         covered, photographed = cells.covered.all(axis=0), cells.photographed.all(axis=0)
         arc = None if cells.arc is None else cells.arc.min(axis=0)

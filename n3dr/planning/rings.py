@@ -105,7 +105,7 @@ class RingCells:
 
 def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.ndarray | None,
                captures_m: np.ndarray | None, capture_ring: np.ndarray | None, centroid_m: np.ndarray, *,
-               view_min_fraction: float, view_max_gap_deg: float, lowest: np.ndarray | None = None,
+               view_min_fraction: float, view_max_gap_deg: float | tuple[float, ...], lowest: np.ndarray | None = None,
                fills_lowest: np.ndarray | None = None, given_up: np.ndarray | None = None) -> RingCells:
     """The cell rule of the module docstring.
 
@@ -114,6 +114,8 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         seen: (R,) f_k (:func:`~n3dr.planning.view_coverage.hull_view_coverage`) or None (view rule
             off or no captures: then only S_k counts, as without rings).
         captures_m, capture_ring: (C, 3) where the images were taken and (C,) their rings (the arc rule).
+        view_max_gap_deg: the arc rule's largest gap, one for every ring or (J,) one per ring
+            (:func:`~n3dr.planning.policies.ring_gaps_deg`); 0 (or 0 on ring 0) turns the rule off.
         lowest: (C,) bool, the captures taken at the lowest altitude (:func:`lowest_altitude`): ring 0's
             arc counts only these; None: every ring-0 capture.
         fills_lowest: (U,) bool, the UAVs flying that altitude; for the others ring 0's cells read as
@@ -129,14 +131,15 @@ def ring_cells(geom: OrbitGeometry, n_uavs: int, ratio_s: np.ndarray, seen: np.n
         ratio = np.minimum(ratio, seen / view_min_fraction)
     ratio_view = ratio.copy()  # S_k and f_k, without the arc rule
     arc = holds = None
-    if seen is not None and view_max_gap_deg > 0 and captures_m is not None:
+    gaps = np.broadcast_to(np.asarray(view_max_gap_deg, dtype=float), (j_n,))
+    if seen is not None and gaps[0] > 0 and captures_m is not None:
         cams = np.asarray(captures_m, dtype=float).reshape(-1, 3)
         ring = np.asarray(capture_ring, dtype=int)
         groups = [ring == j for j in range(j_n)]
         if lowest is not None:
             groups[0] = groups[0] & np.asarray(lowest, dtype=bool)
-        arc = np.stack([arc_coverage(cams[m], centroid_m, geom, view_max_gap_deg) for m in groups])
-        hold_jr = np.stack([arc_hold_azimuths([(cams[m], view_max_gap_deg)], centroid_m, geom) for m in groups])
+        arc = np.stack([arc_coverage(cams[m], centroid_m, geom, gaps[j]) for j, m in enumerate(groups)])
+        hold_jr = np.stack([arc_hold_azimuths([(cams[m], gaps[j])], centroid_m, geom) for j, m in enumerate(groups)])
         holds = np.broadcast_to(hold_jr.T[None], (n_uavs, r_n, j_n)).copy()
         ratio = np.minimum(ratio, np.where(arc >= 1.0 - 1e-9, 1.0, arc))
     covered = ratio >= 1.0

@@ -116,6 +116,12 @@ def test_the_lowest_ring_has_its_own_capture_spacing() -> None:
     assert not revisits([_at(0.0)], _at(13.0), 0.6, rec.spacing_at(0, _at(13.0)))
     up = _at(13.0, z=1.33)
     assert not moved_enough((_at(0.0, z=1.33), 0.0), (up, 0.0), 0.6, rec.spacing_at(0, up))
+    # the top ring's own spacing (mission.flight.top_ring_capture_spacing_deg), UAV 1 10 cm higher
+    rec.top_ring_m, rec.top_ring_spacing_rad = [1.22, 1.32], math.radians(24)
+    assert rec.spacing_at(0, _at(0.0, z=1.23)) == math.radians(24)
+    assert rec.spacing_at(1, _at(0.0, z=1.23)) == math.radians(16)  # between UAV 1's rings
+    assert rec.spacing_at(1, _at(0.0, z=1.31)) == math.radians(24)
+    assert rec.spacing_at(0, _at(0.0, z=1.03)) == math.radians(11)  # the lowest ring keeps its own
 
 
 class _FakeSession:

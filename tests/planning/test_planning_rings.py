@@ -131,6 +131,36 @@ def test_a_hole_in_one_rings_arc_sends_a_uav_to_that_cell(tall) -> None:
     assert hold == pytest.approx(230.0, abs=2.0)  # the middle of the hole
 
 
+def test_the_top_ring_has_its_own_arc_gap(tall) -> None:
+    """``planning.view_top_ring_max_gap_deg`` on a plan whose last ring is the top ring: the same
+    60-degree hole in ring 1's arc as above is a hole with the general gap (24 degrees), and none
+    when the top ring's gap is 90 degrees (and the plan has a top ring); ring 0 keeps the general gap."""
+    from n3dr.planning.policies import ring_gaps_deg
+
+    cams, uavs = _flown([0, 1])
+    az = np.degrees(np.arctan2(cams[:, 1], cams[:, 0])) % 360.0
+    keep = ~((cams[:, 2] > 0.5) & (az > 200.0) & (az < 260.0))
+    cams, uavs = cams[keep], tuple(np.asarray(uavs)[keep])
+    cfg = load_config(overrides={"mission.regions": 4, "mission.object_centroid_m": list(CENTRE),
+                                 "planning.view_top_ring_max_gap_deg": 90.0})
+    top = dataclasses.replace(_plan(), top_ring=True)
+    inp = CoverageInput(_sfm(tall, cams, 5), capture_centers_m=cams, capture_uavs=uavs)
+    for plan, todo_expected in ((_plan(), [(1, 2)]), (top, [])):
+        s = settings_from_config(cfg, plan)
+        assert ring_gaps_deg(s.geom, s) == ((24.0, 90.0) if plan.top_ring else (24.0, 24.0))
+        d = decide(inp, opposing_starts(s.geom, 2), s)
+        todo = [(c.ring, c.region) for c in d.cells if not c.photographed]
+        assert todo == todo_expected, [(c.ring, c.region, c.seen, c.arc) for c in d.cells]
+    # a hole of 60 degrees in ring 0 is one whatever the top ring's gap
+    cams0, uavs0 = _flown([0, 1])
+    az0 = np.degrees(np.arctan2(cams0[:, 1], cams0[:, 0])) % 360.0
+    keep0 = ~((cams0[:, 2] < 0.5) & (az0 > 200.0) & (az0 < 260.0))
+    s = settings_from_config(cfg, top)
+    d = decide(CoverageInput(_sfm(tall, cams0[keep0], 5), capture_centers_m=cams0[keep0],
+                             capture_uavs=tuple(np.asarray(uavs0)[keep0])), opposing_starts(s.geom, 2), s)
+    assert (0, 2) in [(c.ring, c.region) for c in d.cells if not c.photographed]
+
+
 def test_the_lowest_rings_arc_counts_the_lowest_altitude_only(tall) -> None:
     """Both UAVs all around ring 1 and UAV 1 all around ring 0 (0.325 m), UAV 0 (0.225 m) all around
     ring 0 but for 60 degrees of region 2. Every UAV's captures together close ring 0's arc, but
