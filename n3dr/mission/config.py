@@ -34,7 +34,7 @@ class FlightConfig(Section):
     )
     stall_valve_per_uav: bool = Field(
         True,
-        description="Dynamic policies: a UAV that stored no image for 3 s in a cell the planner still wants photographed gets the stall valve (half the capture spacing, for the revisit rule too) on its own, not only when no UAV stored one; without it an arc hole narrower than twice the capture spacing is never filled.",
+        description="Dynamic policies: a UAV that stored no image for 3 s in a cell the planner still wants photographed gets the stall valve (half the capture spacing, also for the revisit rule) on its own, not only when no UAV stored one; without it an arc hole narrower than twice the capture spacing is never filled.",
     )
     static_capture_spacing_deg: float | Literal["auto"] = Field(
         "auto",

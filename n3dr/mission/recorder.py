@@ -159,25 +159,36 @@ class FrameRecorder:
         last = max((c.last_stored_mono or 0.0) for c in self.counts)
         return last > 0.0 and time.monotonic() - last >= STALL_S
 
-    def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
-        """The stall valve for a scan frame of ``uav`` at ``pos``: halved spacing (also the revisit rule's).
+    def valve(self, uav: int, pos: tuple[float, float, float]) -> str | None:
+        """The stall valve for a scan frame of ``uav`` at ``pos``: ``"shared"``, ``"own"`` or None (shut).
 
-        Shut while the UAV is in transit to a plan's goal (``in_transit``).
-        Open when no UAV stored an image for ``STALL_S`` (:meth:`stalled`), or when this UAV stored
-        none for that long in a cell the planner still wants photographed (``open_cell``). The second
-        case is a hole in an arc narrower than twice the capture spacing: no frame in it is a capture
-        spacing from the UAV's last image *and* from every image it stored, so nothing is stored
-        there, and the other UAV's valve images (one every ~3 s) kept the shared valve shut
-        (measured, session 28: tall, seed 1, a 30.5° hole on ring 1 held for 27 s until the stall
-        rule gave the cell up)."""
+        Both halve the capture spacing. ``"shared"``: no UAV stored an image for ``STALL_S``
+        (:meth:`stalled`); without images no merge, so no new decision, would come, so the revisit
+        rule is lifted too (measured, session 29: with it kept, gain's two UAVs slow-orbited regions
+        whose every spot lay within half the spacing of an image, stored nothing for 115 s and ran to
+        the time limit with 14 images). ``"own"``: this UAV stored none for that long in a cell the
+        planner still wants photographed (``open_cell``) while the other UAV stores: a hole in an arc
+        narrower than twice the capture spacing, where no frame is a capture spacing from the UAV's
+        last image *and* from every image it stored, while the other UAV's images kept the shared
+        valve shut (session 28: tall, seed 1, a 30.5° hole on ring 1 held for 27 s until the stall
+        rule gave the cell up). The revisit rule keeps the halved spacing there: a hole wider than
+        the spacing has its middle more than half of it from both ends (session 29: without it, a UAV
+        held by a 26° hole stored its valve images back at 18-29°, within 1° of images it had).
+        Both stay shut while the UAV is in transit to a plan's goal (``in_transit``)."""
         if self.in_transit is not None and self.in_transit(uav):
-            return False
+            return None
         if self.stalled():
-            return True
+            return "shared"
         if self.open_cell is None:
-            return False
+            return None
         last = self.counts[uav].last_stored_mono
-        return last is not None and time.monotonic() - last >= STALL_S and self.open_cell(uav, pos)
+        if last is not None and time.monotonic() - last >= STALL_S and self.open_cell(uav, pos):
+            return "own"
+        return None
+
+    def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
+        """Whether either stall valve (:meth:`valve`) is open for a scan frame of ``uav`` at ``pos``."""
+        return self.valve(uav, pos) is not None
 
     @property
     def stored_total(self) -> int:
@@ -301,15 +312,13 @@ class FrameRecorder:
         # a 29.7° hole on printed's side ring, the UAV's last image 14.6° from where its slow orbit
         # turned, 16° spacing: nothing stored for 70 s, the mission ended on its time limit)
         base = self.spacing_at(uav, pos)
-        valve = self.novel_only and pilot.state == PilotState.SCAN and self.valve_open(uav, pos)
+        valve = self.valve(uav, pos) if self.novel_only and pilot.state == PilotState.SCAN else None
         spacing = 0.5 * base if valve else base
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, spacing):
             return self._skip(uav, "spacing")
-        # the revisit rule stays on under the valve, at its halved spacing: a hole wider than the
-        # spacing has a middle more than half of it from both its ends, while a frame back at an image
-        # already stored adds no view (session 29: a UAV held 22 s by a 26° hole on the top ring
-        # stored 5 valve images at 18-29°, three within 1° of earlier ones, none in the hole)
-        if not forced and self.novel_only and pilot.state == PilotState.SCAN \
+        # the revisit rule: lifted by the shared valve (the loop needs an image), at the halved
+        # spacing under a UAV's own valve (its hole's middle, not back at its images; :meth:`valve`)
+        if not forced and self.novel_only and pilot.state == PilotState.SCAN and valve != "shared" \
                 and revisits(self._stored_m[uav], pos, self.radius_m, spacing):
             return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:

@@ -213,3 +213,34 @@ def test_the_stall_valve_is_shut_while_the_uav_flies_to_its_goal() -> None:
     assert rec.valve_open(1, _at(6.0))
     rec.in_transit = lambda uav: True
     assert not rec.valve_open(1, _at(6.0))
+
+
+def test_the_shared_valve_lifts_the_revisit_rule_so_the_loop_gets_an_image() -> None:
+    """Session 29 (gain, printed, budget 50): with the revisit rule kept under the shared valve (no
+    UAV stored for 3 s), both UAVs slow-orbited regions whose every spot lay within half the spacing
+    of an image, stored nothing for 115 s, so no merge and no decision came, and the mission ran to
+    its time limit with 14 images. The shared valve lifts the rule (a frame back at 19.5°, next to
+    the image at 19°, is stored); a UAV's own valve keeps it at half the spacing (skipped)."""
+    import asyncio
+    import time
+    from types import SimpleNamespace
+
+    def frame_at(deg: float, other_stored_s: float) -> dict:
+        rec = _recorder([])
+        rec.session, rec.on_stored, rec.open_cell = _FakeSession(), (lambda fr: None), (lambda uav, pos: True)
+        for a in (353.0, 19.0, 28.0):
+            rec._stored_m[1].append(_at(a))
+        rec._last[1] = (_at(28.0), math.radians(28.0) + math.pi)
+        now = time.monotonic()
+        rec.counts[0].last_stored_mono = now - other_stored_s
+        rec.counts[1].last_stored_mono = now - 4.0
+        assert rec.valve(1, _at(deg)) == ("shared" if other_stored_s >= 3.0 else "own")
+        h = PoseHistory()
+        for k in range(11):
+            h.add(Telemetry(20.0 + 0.025 * k, 0, _at(deg), math.radians(deg) + math.pi))
+        pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(deg)[:2], 1.0, 0.0))
+        asyncio.run(rec._handle(1, SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None), pilot, h))
+        return {"skipped": dict(rec.counts[1].skipped), "stored": rec.counts[1].stored}
+
+    assert frame_at(19.5, other_stored_s=5.0) == {"skipped": {}, "stored": 1}
+    assert frame_at(19.5, other_stored_s=1.0) == {"skipped": {"revisit": 1}, "stored": 0}
