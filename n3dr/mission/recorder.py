@@ -73,13 +73,26 @@ class FrameRecorder:
                  covered: Callable[[tuple[float, float, float]], bool] | None = None, novel_only: bool = False,
                  on_run_end: Callable[[int], None] | None = None, ring_change_tolerance_m: float | None = None,
                  lowest_ring_m: list[float] | None = None, lowest_ring_spacing_rad: float | None = None,
-                 open_cell: Callable[[int, tuple[float, float, float]], bool] | None = None) -> None:
+                 top_ring_m: list[float] | None = None, top_ring_spacing_rad: float | None = None,
+                 open_cell: Callable[[int, tuple[float, float, float]], bool] | None = None,
+                 in_transit: Callable[[int], bool] | None = None) -> None:
         self.session = session
+        self.in_transit = in_transit
+        """Dynamic policies: ``in_transit(uav)`` is true while the UAV flies the path of a plan to its
+        goal (not yet holding there). Its valve stays shut (:meth:`valve_open`): the stall the valve
+        cures is a UAV *held* in a hole; on its way a UAV is going where the planner sent it, and
+        valve images there land between images it has (session 29: 3 of 59 images of a mission were
+        stored in transit at half the spacing, 4-9° from their neighbours). None: no such gate."""
         self.open_cell = open_cell
         """Dynamic policies: ``open_cell(uav, position)`` is true where the latest coverage decision
         still wants the UAV's (region, ring) cell photographed. A UAV there that stored nothing for
         ``STALL_S`` gets the stall valve on its own (:meth:`valve_open`), whatever the other UAV
         stores. None: the valve opens only when no UAV stored an image (the rule before session 28)."""
+        self.top_ring_m = top_ring_m
+        self.top_ring_spacing_rad = top_ring_spacing_rad
+        """Dynamic policies on an orbit plan with a top ring: the capture spacing of frames taken
+        within ``ring_change_tolerance_m`` of UAV ``i``'s top ring altitude ``top_ring_m[i]`` (None:
+        ``spacing_rad``)."""
         self.lowest_ring_m = lowest_ring_m
         self.lowest_ring_spacing_rad = lowest_ring_spacing_rad
         """Dynamic policies on an orbit plan with several rings: the capture spacing of frames taken
@@ -146,22 +159,36 @@ class FrameRecorder:
         last = max((c.last_stored_mono or 0.0) for c in self.counts)
         return last > 0.0 and time.monotonic() - last >= STALL_S
 
-    def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
-        """The stall valve for a scan frame of ``uav`` at ``pos``: halved spacing, no revisit skip.
+    def valve(self, uav: int, pos: tuple[float, float, float]) -> str | None:
+        """The stall valve for a scan frame of ``uav`` at ``pos``: ``"shared"``, ``"own"`` or None (shut).
 
-        Open when no UAV stored an image for ``STALL_S`` (:meth:`stalled`), or when this UAV stored
-        none for that long in a cell the planner still wants photographed (``open_cell``). The second
-        case is a hole in an arc narrower than twice the capture spacing: no frame in it is a capture
-        spacing from the UAV's last image *and* from every image it stored, so nothing is stored
-        there, and the other UAV's valve images (one every ~3 s) kept the shared valve shut
-        (measured, session 28: tall, seed 1, a 30.5° hole on ring 1 held for 27 s until the stall
-        rule gave the cell up)."""
+        Both halve the capture spacing. ``"shared"``: no UAV stored an image for ``STALL_S``
+        (:meth:`stalled`); without images no merge, so no new decision, would come, so the revisit
+        rule is lifted too (measured, session 29: with it kept, gain's two UAVs slow-orbited regions
+        whose every spot lay within half the spacing of an image, stored nothing for 115 s and ran to
+        the time limit with 14 images). ``"own"``: this UAV stored none for that long in a cell the
+        planner still wants photographed (``open_cell``) while the other UAV stores: a hole in an arc
+        narrower than twice the capture spacing, where no frame is a capture spacing from the UAV's
+        last image *and* from every image it stored, while the other UAV's images kept the shared
+        valve shut (session 28: tall, seed 1, a 30.5° hole on ring 1 held for 27 s until the stall
+        rule gave the cell up). The revisit rule keeps the halved spacing there: a hole wider than
+        the spacing has its middle more than half of it from both ends (session 29: without it, a UAV
+        held by a 26° hole stored its valve images back at 18-29°, within 1° of images it had).
+        Both stay shut while the UAV is in transit to a plan's goal (``in_transit``)."""
+        if self.in_transit is not None and self.in_transit(uav):
+            return None
         if self.stalled():
-            return True
+            return "shared"
         if self.open_cell is None:
-            return False
+            return None
         last = self.counts[uav].last_stored_mono
-        return last is not None and time.monotonic() - last >= STALL_S and self.open_cell(uav, pos)
+        if last is not None and time.monotonic() - last >= STALL_S and self.open_cell(uav, pos):
+            return "own"
+        return None
+
+    def valve_open(self, uav: int, pos: tuple[float, float, float]) -> bool:
+        """Whether either stall valve (:meth:`valve`) is open for a scan frame of ``uav`` at ``pos``."""
+        return self.valve(uav, pos) is not None
 
     @property
     def stored_total(self) -> int:
@@ -215,11 +242,17 @@ class FrameRecorder:
                 self.on_run_end(uav)
 
     def spacing_at(self, uav: int, pos: tuple[float, float, float]) -> float:
-        """The capture spacing (rad) of a frame of ``uav`` taken at ``pos``: the lowest ring's or ``spacing_rad``."""
-        if self.lowest_ring_spacing_rad is None or self.lowest_ring_m is None or self.ring_change_tolerance_m is None:
+        """The capture spacing (rad) of a frame of ``uav`` taken at ``pos``: the lowest ring's, the top
+        ring's or ``spacing_rad``."""
+        tol = self.ring_change_tolerance_m
+        if tol is None:
             return self.spacing_rad
-        if abs(pos[2] - self.lowest_ring_m[uav]) <= self.ring_change_tolerance_m:
+        if self.lowest_ring_spacing_rad is not None and self.lowest_ring_m is not None \
+                and abs(pos[2] - self.lowest_ring_m[uav]) <= tol:
             return self.lowest_ring_spacing_rad
+        if self.top_ring_spacing_rad is not None and self.top_ring_m is not None \
+                and abs(pos[2] - self.top_ring_m[uav]) <= tol:
+            return self.top_ring_spacing_rad
         return self.spacing_rad
 
     @property
@@ -279,12 +312,14 @@ class FrameRecorder:
         # a 29.7° hole on printed's side ring, the UAV's last image 14.6° from where its slow orbit
         # turned, 16° spacing: nothing stored for 70 s, the mission ended on its time limit)
         base = self.spacing_at(uav, pos)
-        valve = self.novel_only and pilot.state == PilotState.SCAN and self.valve_open(uav, pos)
+        valve = self.valve(uav, pos) if self.novel_only and pilot.state == PilotState.SCAN else None
         spacing = 0.5 * base if valve else base
         if not forced and not moved_enough(self._last[uav], (pos, yaw), self.radius_m, spacing):
             return self._skip(uav, "spacing")
-        if not forced and self.novel_only and pilot.state == PilotState.SCAN and not valve \
-                and revisits(self._stored_m[uav], pos, self.radius_m, base):
+        # the revisit rule: lifted by the shared valve (the loop needs an image), at the halved
+        # spacing under a UAV's own valve (its hole's middle, not back at its images; :meth:`valve`)
+        if not forced and self.novel_only and pilot.state == PilotState.SCAN and valve != "shared" \
+                and revisits(self._stored_m[uav], pos, self.radius_m, spacing):
             return self._skip_run(uav, "revisit")
         if self.reserved >= self.image_budget:
             self.budget_reached.set()

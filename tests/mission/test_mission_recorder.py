@@ -116,6 +116,47 @@ def test_the_lowest_ring_has_its_own_capture_spacing() -> None:
     assert not revisits([_at(0.0)], _at(13.0), 0.6, rec.spacing_at(0, _at(13.0)))
     up = _at(13.0, z=1.33)
     assert not moved_enough((_at(0.0, z=1.33), 0.0), (up, 0.0), 0.6, rec.spacing_at(0, up))
+    # the top ring's own spacing (mission.flight.top_ring_capture_spacing_deg), UAV 1 10 cm higher
+    rec.top_ring_m, rec.top_ring_spacing_rad = [1.22, 1.32], math.radians(24)
+    assert rec.spacing_at(0, _at(0.0, z=1.23)) == math.radians(24)
+    assert rec.spacing_at(1, _at(0.0, z=1.23)) == math.radians(16)  # between UAV 1's rings
+    assert rec.spacing_at(1, _at(0.0, z=1.31)) == math.radians(24)
+    assert rec.spacing_at(0, _at(0.0, z=1.03)) == math.radians(11)  # the lowest ring keeps its own
+
+
+class _FakeSession:
+    def add_frame(self, **kw):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(file=f"images/uav{kw['uav']}/x.png")
+
+    def resolve(self, f):
+        return f
+
+
+def _valve_frame(stored_deg: tuple[float, ...], frame_deg: float, open_cell, stored: list, z: float = 1.1,
+                 in_transit=None) -> dict:
+    """UAV 1 stored images at ``stored_deg`` (the last one last) and nothing for 4 s, UAV 0 one a
+    second ago (the shared valve is shut); its next scan frame is taken at ``frame_deg``."""
+    import asyncio
+    import time
+    from types import SimpleNamespace
+
+    rec = _recorder([])
+    rec.session, rec.on_stored, rec.open_cell, rec.in_transit = _FakeSession(), stored.append, open_cell, in_transit
+    for a in stored_deg:
+        rec._stored_m[1].append(_at(a, z=z))
+    rec._last[1] = (_at(stored_deg[-1], z=z), math.radians(stored_deg[-1]) + math.pi)
+    now = time.monotonic()
+    rec.counts[0].last_stored_mono = now - 1.0
+    rec.counts[1].last_stored_mono = now - 4.0
+    h = PoseHistory()
+    for k in range(11):
+        h.add(Telemetry(20.0 + 0.025 * k, 0, _at(frame_deg, z=z), math.radians(frame_deg) + math.pi))
+    frame = SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None)
+    pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(frame_deg)[:2], z, 0.0))
+    asyncio.run(rec._handle(1, frame, pilot, h))
+    return {"skipped": dict(rec.counts[1].skipped), "stored": rec.counts[1].stored}
 
 
 def test_a_uav_held_in_a_narrow_arc_hole_gets_the_stall_valve_on_its_own() -> None:
@@ -124,42 +165,82 @@ def test_a_uav_held_in_a_narrow_arc_hole_gets_the_stall_valve_on_its_own() -> No
     ``spacing``), and UAV 0's images every ~3 s kept the shared valve (no UAV stored for 3 s) shut.
     A frame at 14° lies 16.9° from the last image (far enough) but 13.6° from the one at 0.4° (a
     revisit). With ``open_cell`` the UAV's own 3 s without an image opens the valve in a cell the
-    planner still wants photographed (half the spacing, no revisit skip): the frame is stored and
-    splits the hole into 13.6° and 16.9°."""
+    planner still wants photographed (half the spacing, for the revisit rule too): the frame is
+    stored and splits the hole into 13.6° and 16.9°."""
+    stored: list = []
+    assert not _recorder([]).valve_open(1, _at(14.0))  # nobody stored anything yet: no valve
+    before = _valve_frame((0.4, 30.9), 14.0, None, stored)  # the shared valve only
+    assert before["stored"] == 0 and sum(before["skipped"].values()) == 1, before
+    assert _valve_frame((0.4, 30.9), 14.0, lambda uav, pos: False, stored)["stored"] == 0  # a covered cell
+    after = _valve_frame((0.4, 30.9), 14.0, lambda uav, pos: uav == 1, stored)
+    assert after == {"skipped": {}, "stored": 1}, after
+    assert len(stored) == 1 and stored[0].uav == 1
+
+
+def test_the_stall_valve_stores_in_the_hole_not_back_at_an_image() -> None:
+    """Session 29 (printed, seed 1, the top ring): UAV 1 closed its ring with a 26° hole between its
+    images at 353° and 19° and was held there for 22 s; each valve opening stored the frame of the
+    moment, wherever its slow orbit had taken it: 28°, then 19°, 29° and 18° again, within 1° of
+    images it had, and nothing in the hole. Under the valve the revisit rule keeps half the spacing:
+    back at 19.5° (0.5° from an image) the frame is a revisit, in the hole at 6° (13° from both
+    ends) it is stored."""
+    stored: list = []
+    ring = (353.0, 19.0, 28.0)
+    back = _valve_frame(ring, 19.5, lambda uav, pos: True, stored, z=1.32)
+    assert back == {"skipped": {"revisit": 1}, "stored": 0}, back
+    hole = _valve_frame(ring, 6.0, lambda uav, pos: True, stored, z=1.32)
+    assert hole == {"skipped": {}, "stored": 1}, hole
+    # the valve's own spacing: 9° on from the last image is enough (half of 16°), 7° is not
+    assert _valve_frame((353.0, 19.0), 28.0, lambda uav, pos: True, stored, z=1.32)["stored"] == 1
+    assert _valve_frame((353.0, 19.0), 26.0, lambda uav, pos: True, stored, z=1.32)["skipped"] == {"spacing": 1}
+
+
+def test_the_stall_valve_is_shut_while_the_uav_flies_to_its_goal() -> None:
+    """Session 29 (printed, seed 0): on its way to a hole the planner sent it to, UAV 0 stored valve
+    images at half the spacing in between images it had (117° between 108° and 121°, 94° between
+    89° and 98°). In transit (``in_transit``) the valve stays shut, whichever opened it (its own 3 s
+    in an open cell, or no UAV storing for 3 s); holding there, it opens."""
+    stored: list = []
+    ring = (353.0, 19.0, 28.0)
+    moving = _valve_frame(ring, 6.0, lambda uav, pos: True, stored, z=1.32, in_transit=lambda uav: uav == 1)
+    assert moving["stored"] == 0 and sum(moving["skipped"].values()) == 1, moving
+    holding = _valve_frame(ring, 6.0, lambda uav, pos: True, stored, z=1.32, in_transit=lambda uav: False)
+    assert holding == {"skipped": {}, "stored": 1}, holding
+    rec = _recorder([])
+    import time
+
+    rec.counts[0].last_stored_mono = rec.counts[1].last_stored_mono = time.monotonic() - 4.0  # nobody for 4 s
+    assert rec.valve_open(1, _at(6.0))
+    rec.in_transit = lambda uav: True
+    assert not rec.valve_open(1, _at(6.0))
+
+
+def test_the_shared_valve_lifts_the_revisit_rule_so_the_loop_gets_an_image() -> None:
+    """Session 29 (gain, printed, budget 50): with the revisit rule kept under the shared valve (no
+    UAV stored for 3 s), both UAVs slow-orbited regions whose every spot lay within half the spacing
+    of an image, stored nothing for 115 s, so no merge and no decision came, and the mission ran to
+    its time limit with 14 images. The shared valve lifts the rule (a frame back at 19.5°, next to
+    the image at 19°, is stored); a UAV's own valve keeps it at half the spacing (skipped)."""
     import asyncio
     import time
     from types import SimpleNamespace
 
-    stored: list = []
-
-    class FakeSession:
-        def add_frame(self, **kw):
-            return SimpleNamespace(file=f"images/uav{kw['uav']}/x.png")
-
-        def resolve(self, f):
-            return f
-
-    def run(open_cell) -> dict:
+    def frame_at(deg: float, other_stored_s: float) -> dict:
         rec = _recorder([])
-        rec.session, rec.on_stored, rec.open_cell = FakeSession(), stored.append, open_cell
-        for p in (_at(0.4, z=1.1), _at(30.9, z=1.1)):
-            rec._stored_m[1].append(p)
-        rec._last[1] = (_at(30.9, z=1.1), math.radians(30.9) + math.pi)
+        rec.session, rec.on_stored, rec.open_cell = _FakeSession(), (lambda fr: None), (lambda uav, pos: True)
+        for a in (353.0, 19.0, 28.0):
+            rec._stored_m[1].append(_at(a))
+        rec._last[1] = (_at(28.0), math.radians(28.0) + math.pi)
         now = time.monotonic()
-        rec.counts[0].last_stored_mono = now - 1.0  # UAV 0 stored a second ago: the shared valve is shut
-        rec.counts[1].last_stored_mono = now - 4.0  # UAV 1 nothing for 4 s
+        rec.counts[0].last_stored_mono = now - other_stored_s
+        rec.counts[1].last_stored_mono = now - 4.0
+        assert rec.valve(1, _at(deg)) == ("shared" if other_stored_s >= 3.0 else "own")
         h = PoseHistory()
         for k in range(11):
-            h.add(Telemetry(20.0 + 0.025 * k, 0, _at(14.0, z=1.1), math.radians(14.0) + math.pi))
-        frame = SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None)
-        pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(15.6)[:2], 1.1, 0.0))
-        asyncio.run(rec._handle(1, frame, pilot, h))
+            h.add(Telemetry(20.0 + 0.025 * k, 0, _at(deg), math.radians(deg) + math.pi))
+        pilot = SimpleNamespace(state=PilotState.SCAN, target=(*_at(deg)[:2], 1.0, 0.0))
+        asyncio.run(rec._handle(1, SimpleNamespace(t_header_mono=20.2, t_wall=0.0, image=None), pilot, h))
         return {"skipped": dict(rec.counts[1].skipped), "stored": rec.counts[1].stored}
 
-    assert not _recorder([]).valve_open(1, _at(14.0))  # nobody stored anything yet: no valve
-    before = run(None)  # the shared valve only
-    assert before["stored"] == 0 and sum(before["skipped"].values()) == 1, before
-    assert run(lambda uav, pos: False)["stored"] == 0  # a covered cell: no valve of its own
-    after = run(lambda uav, pos: uav == 1)
-    assert after == {"skipped": {}, "stored": 1}, after
-    assert len(stored) == 1 and stored[0].uav == 1
+    assert frame_at(19.5, other_stored_s=5.0) == {"skipped": {}, "stored": 1}
+    assert frame_at(19.5, other_stored_s=1.0) == {"skipped": {"revisit": 1}, "stored": 0}
