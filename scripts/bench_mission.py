@@ -285,7 +285,9 @@ def main() -> int:
     if a.ingest_s > 0:
         args = ["--uavs", "2", "--regions", "4", "--positioning", a.positioning, "--policy", "algorithm1",
                 "--max-images", "100000", "--time-limit", str(a.ingest_s), "--set", "sim.camera_rate_hz=10",
-                "--set", "mission.flight.capture_spacing_deg=0.11", "--set", "mission.tau_coverage=1000000",
+                "--set", "mission.flight.capture_spacing_deg=0.11",
+                "--set", "mission.flight.lowest_ring_capture_spacing_deg=0.11",  # (9° by default since session 29)
+                "--set", "mission.tau_coverage=1000000",
                 # an unreachable τ: no region's S_k / τ_k can rise, so the stall rule would give every cell up and
                 # end the run "covered" after ~200 s with the regions' frames skipped (session 28)
                 "--set", "planning.stall_decisions=0", *extra]
