@@ -17,7 +17,7 @@ import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -159,7 +159,7 @@ class FrameRecorder:
         last = max((c.last_stored_mono or 0.0) for c in self.counts)
         return last > 0.0 and time.monotonic() - last >= STALL_S
 
-    def valve(self, uav: int, pos: tuple[float, float, float]) -> str | None:
+    def valve(self, uav: int, pos: tuple[float, float, float]) -> Literal["shared", "own"] | None:
         """The stall valve for a scan frame of ``uav`` at ``pos``: ``"shared"``, ``"own"`` or None (shut).
 
         Both halve the capture spacing. ``"shared"``: no UAV stored an image for ``STALL_S``
